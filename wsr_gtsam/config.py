@@ -193,6 +193,8 @@ class WindowGraphConfig:
     summary: Literal["quadratic", "stacked", "per_dot"] = "quadratic"  # dot factor form
     # quadratic summaries and the odometry edge of a keyframe in one factor (speed)
     group_by_keyframe: bool = True
+    # ... and this many consecutive keyframes in one vectorised factor (speed; 1: per keyframe)
+    factor_block_keyframes: int = 16
     rounds: int = 3  # association + IRLS rounds of the last stage, each a LM solve
     initial_gate_m: float = 0.10  # association gate of the first round (EKF-stage window)
     gate_m: float = 0.03  # ... shrinking geometrically to this in the last round

@@ -556,42 +556,75 @@ def test_bad_inputs_raise_named_errors(lap: Synth) -> None:
     wpose=st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-3.1, 3.1)),
     mount=st.booleans(),
     rotation=st.booleans(),
+    polygon=st.booleans(),
+    gyro=st.booleans(),
 )
-def test_keyframe_factor_is_odometry_plus_dot_factors(
-    pa: tuple, rel: tuple, wpose: tuple, mount: bool, rotation: bool
+def test_block_factor_is_odometry_plus_dot_factors(
+    pa: tuple, rel: tuple, wpose: tuple, mount: bool, rotation: bool, polygon: bool, gyro: bool
 ) -> None:
-    """The grouped factor has exactly the cost of the separate ones, and right Jacobians."""
-    e = wg.OdometryEdge(
-        np.array([0.01, 0.02]), np.array([0.01, 0.05]), np.array([0.005, 0.02]),
-        0.07, 0.03, 0.03, 0.07,
-    )  # fmt: skip
-    sig = np.array([0.01, 0.02, 0.005, 0.003])
-    gy = (0.08, 0.5, 0)
+    """A block of keyframes in one factor has exactly the cost of the separate factors.
+
+    Three keyframes (the middle one without dots, the last without an odometry
+    edge), two gyro bias segments, and right Jacobians on every key.
+    """
+    edges = [
+        wg.OdometryEdge(
+            np.array([0.01, 0.02]), np.array([0.01, 0.05]), np.array([0.005, 0.02]),
+            0.07, 0.03, 0.03, 0.07,
+        ),
+        wg.OdometryEdge(
+            np.array([0.03]), np.array([-0.02]), np.array([0.015]), -0.04, 0.03, 0.03, 0.04
+        ),
+    ]  # fmt: skip
+    sig = np.array([0.01, 0.02, 0.005, 0.003]) if gyro else np.array([0.01, 0.02, 0.005])
+    gys = [(0.08, 0.5, 0), (-0.03, 0.4, 1)] if gyro else [None, None]
     off = np.array([[0.0, 0.3], [0.05, 0.31], [0.02, -0.8], [0.1, 0.2]])
     cols = ([np.tile([0.0, 1.0], (4, 1))] if mount else []) + (
         [np.array([[0.0, 0.15, -0.15, 0.0, -0.3, 0.0]] * 4) + 0.01 * off[:, :1]] if rotation else []
     )
     lat = np.hstack(cols) if cols else None
-    terms = [
-        (j, wg._summary_rows(off + 0.01 * j, np.full(4, 1e4), "quadratic", lat)) for j in (0, 2)
+
+    def dot_terms(js: tuple[int, ...]) -> list[tuple[int, np.ndarray]]:
+        return [
+            (j, wg._summary_rows(off + 0.01 * j, np.full(4, 1e4), "quadratic", lat)) for j in js
+        ]
+
+    items = [
+        (0, (edges[0], sig, gys[0]), dot_terms((0, 2))),
+        (1, (edges[1], sig, gys[1]), []),
+        (2, None, dot_terms((1,))),
     ]
     v = gtsam.Values()
-    a = gtsam.Pose2(*pa)
-    v.insert(wg.X(0), a)
-    v.insert(wg.X(1), a.compose(gtsam.Pose2(*rel)))
+    x = gtsam.Pose2(*pa)
+    for k in range(3):
+        v.insert(wg.X(k), x)
+        x = x.compose(gtsam.Pose2(*rel))
     v.insert(wg.KEY_C, np.array([1.01, 0.98, 0.01]))
-    v.insert(wg.B(0), np.array([0.002]))
-    v.insert(wg.KEY_G, np.array([1.01]))
-    v.insert(wg.KEY_W, gtsam.Pose2(*wpose))
-    v.insert(wg.KEY_S, np.array([1.8, 0.9]))
+    if gyro:
+        v.insert(wg.B(0), np.array([0.002]))
+        v.insert(wg.B(1), np.array([-0.001]))
+        v.insert(wg.KEY_G, np.array([1.01]))
+    model: wg.WindowModel
+    if polygon:
+        model = wg.PolygonModel(3)
+        for j in range(3):
+            v.insert(wg.L(j), np.array([wpose[2] + 2.1 * j, 0.5 + 0.2 * j]))
+    else:
+        model = wg.RectangleModel()
+        v.insert(wg.KEY_W, gtsam.Pose2(*wpose))
+        v.insert(wg.KEY_S, np.array([1.8, 0.9]))
     if mount:
         v.insert(wg.KEY_M, np.array([0.002]))
     if rotation:
         v.insert(wg.KEY_R, np.array([0.01, -0.008, 0.012]))
-    model = wg.RectangleModel()
-    f = wg._keyframe_factor(model, 0, (e, sig, gy), terms, mount, rotation)
-    sep = [wg._odometry_factor(e, 0, sig, gy)] + [
-        wg._dot_summary_factor(model, wg.X(0), j, rows, None, mount, rotation) for j, rows in terms
+    f = wg._block_factor(model, items, mount, rotation)
+    sep = [
+        wg._odometry_factor(e, k, sig, gy) for k, (e, gy) in enumerate(zip(edges, gys, strict=True))
+    ]
+    sep += [
+        wg._dot_summary_factor(model, wg.X(k), j, rows, None, mount, rotation)
+        for k, _, terms in items
+        for j, rows in terms
     ]
     assert f.error(v) == pytest.approx(sum(g.error(v) for g in sep), rel=1e-12)
     for an, nu in zip(_analytic_jacobians(f, v), _numeric_jacobians(f, v), strict=True):

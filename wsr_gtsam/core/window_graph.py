@@ -42,6 +42,16 @@ Choices, and the measurements behind them (``benchmarks/results/``):
   and the sparse solve 0.004 s). Grouping takes the graph from 1232 to 417
   factors with the same cost (tested): solve 2.55 → 2.0 s (the same run, loaded
   2-core machine). Disabled automatically with a robust odometry loss.
+* Blocks (``window.factor_block_keyframes``, 16): consecutive keyframes share
+  one factor whose residuals and Jacobians are array operations over the block
+  (``_block_factor``; the same cost as the separate factors, tested). With the
+  mount rotation the per-keyframe factor's own numpy work (~150 µs a call,
+  13k calls over the 9 LM solves of the bundled recording) had become most of
+  the time. ``window_graph`` on the bundled recording, one run, quiet 2-core
+  machine, by block size: 1 → 2.08 s, 4 → 0.79, 8 → 0.60, 16 → 0.60, 32 →
+  0.95, 64 → 2.65 s (the marginals of a graph of big dense blocks dominate);
+  the corners agree to 0.15 mm (the association rounds see slightly different
+  LM paths).
 * Measured and not kept: no growing stages with 2 rounds (bundled 2.3 s, façade
   fine, but ``harsh`` sides 5.0 → 9.7 mm: the whole-log gyro dead reckoning is too
   far off for the association); 4 m stage steps + 2 rounds (harsh corners mean
@@ -353,6 +363,10 @@ class OdometryEdge:
         J[2, 1] = self.turn
         J[2, 2] = self.dist
         return p, st * self.turn + cu * self.dist, J
+
+
+OdometryTerm = tuple[OdometryEdge, FloatArray, tuple[float, float, int] | None]
+"""A keyframe edge's odometry: the edge, its σ (along, lateral, θ[, gyro θ]), its gyro data."""
 
 
 def odometry_edges(
@@ -868,60 +882,185 @@ def _odometry_factor(
     return gtsam.CustomFactor(model, keys, error)
 
 
-def _keyframe_factor(
+def _block_factor(
     model: WindowModel,
-    k: int,
-    odometry: tuple[OdometryEdge, FloatArray, tuple[float, float, int] | None] | None,
-    dot_terms: Sequence[tuple[int, FloatArray]],
+    items: Sequence[tuple[int, OdometryTerm | None, Sequence[tuple[int, FloatArray]]]],
     mount: bool = False,
     rotation: bool = False,
 ) -> gtsam.CustomFactor:
-    """Keyframe k's odometry edge (k → k+1, whitened by its σ) and all its dot summaries in one.
+    """Several keyframes' odometry edges (k → k+1, whitened by σ) and dot summaries in one factor.
 
-    The same cost as one ``_odometry_factor`` plus one ``_dot_summary_factor``
-    per edge; GTSAM's Python call-out costs ~60 µs per factor and linearisation
-    whatever the factor's size (measured: it is most of the solve), so fewer,
-    bigger factors are faster.
+    ``items``: (keyframe k, its odometry term or None, its (edge j, rows) dot
+    summaries). The same cost as one ``_odometry_factor`` per edge plus one
+    ``_dot_summary_factor`` per (keyframe, edge) — tested — but evaluated with
+    array operations over the whole block: GTSAM's Python call-out costs
+    ~60 µs per factor and linearisation, and the per-factor numpy work of small
+    factors as much again (cProfile, module doc "Grouping").
     """
-    keys: list[int] = [X(k)]
-    if odometry is not None:
-        keys += [X(k + 1), KEY_C] + ([B(odometry[2][2]), KEY_G] if odometry[2] else [])
-    for j, _ in dot_terms:
-        keys += [q for q in model.dot_keys(j) if q not in keys]
-    mkeys = _mount_keys(mount, rotation)
-    if dot_terms:
-        keys += mkeys
-    col = {q: i for i, q in enumerate(keys)}
+    odo = [(k, o) for k, o, _ in items if o is not None]
+    terms = [(k, j, rows) for k, _, dt in items for j, rows in dt]
+    n_e = len(odo)
+    has_gyro = n_e > 0 and odo[0][1][2] is not None
+    pose_ids = sorted({k for k, _, _ in items} | {k + 1 for k, _ in odo})
+    pose_of = {k: i for i, k in enumerate(pose_ids)}
+    keys: list[int] = [X(k) for k in pose_ids]
+    if n_e:
+        keys.append(KEY_C)
+    segs: list[int] = []
+    if has_gyro:
+        segs = sorted({int(o[2][2]) for _, o in odo if o[2] is not None})
+        keys += [B(s) for s in segs] + [KEY_G]
+    edges_used = sorted({j for _, j, _ in terms})
+    win_keys = list(dict.fromkeys(q for j in edges_used for q in model.dot_keys(j)))
+    mkeys = _mount_keys(mount, rotation) if terms else []
+    keys += win_keys + mkeys
     dims = [_key_dim(q) for q in keys]
-    n_rows = (len(odometry[1]) if odometry is not None else 0) + sum(len(r) for _, r in dot_terms)
-    inv_sigma = 1.0 / odometry[1] if odometry is not None else np.zeros(0)
+    col0 = np.concatenate([[0], np.cumsum(dims)]).astype(np.int64)
+    col = {q: int(col0[i]) for i, q in enumerate(keys)}
+    n_cols = int(col0[-1])
+    pose_col = col0[: len(pose_ids)]
+
+    # --- odometry, padded to the longest edge (zero steps add nothing)
+    n_o = 4 if has_gyro else 3
+    n_steps = max((len(o[0].ds) for _, o in odo), default=0)
+    ds, th_mid, s_mid = (np.zeros((n_e, n_steps)) for _ in range(3))
+    turn, dist = np.zeros(n_e), np.zeros(n_e)
+    inv_sigma = np.ones((n_e, n_o))
+    g_turn, g_dt = np.zeros(n_e), np.zeros(n_e)
+    g_seg = np.zeros(n_e, dtype=np.int64)
+    ia = np.array([pose_of[k] for k, _ in odo], dtype=np.int64)
+    ib = np.array([pose_of[k + 1] for k, _ in odo], dtype=np.int64)
+    seg_index = {s: i for i, s in enumerate(segs)}
+    for i, (_, (edge, sig, gy)) in enumerate(odo):
+        m = len(edge.ds)
+        ds[i, :m], th_mid[i, :m], s_mid[i, :m] = edge.ds, edge.theta_mid, edge.s_mid
+        turn[i], dist[i] = edge.turn, edge.dist
+        inv_sigma[i] = 1.0 / np.asarray(sig, dtype=float)
+        if gy is not None:
+            g_turn[i], g_dt[i], g_seg[i] = gy[0], gy[1], seg_index[int(gy[2])]
+    o_rows = np.arange(n_e * n_o, dtype=np.int64).reshape(n_e, n_o)
+    cols3 = np.arange(3)
+    ja_cols = pose_col[ia][:, None] + cols3
+    jb_cols = pose_col[ib][:, None] + cols3
+    seg_cols = np.array([col[B(s)] for s in segs], dtype=np.int64)
+
+    # --- dot summaries, all rows stacked
+    rows_all = np.vstack([r for _, _, r in terms]) if terms else np.zeros((0, 3 + 2 * len(mkeys)))
+    row_term = np.concatenate(
+        [np.full(len(r), t, dtype=np.int64) for t, (_, _, r) in enumerate(terms)]
+    ) if terms else np.zeros(0, dtype=np.int64)  # fmt: skip
+    t_pose = np.array([pose_of[k] for k, _, _ in terms], dtype=np.int64)
+    t_edge = np.array([j for _, j, _ in terms], dtype=np.int64)
+    n_d = len(rows_all)
+    d_rows = n_e * n_o + np.arange(n_d, dtype=np.int64)
+    r_pose_cols = pose_col[t_pose[row_term]][:, None] + cols3
+    r_edge = t_edge[row_term]
+    n_mu = rows_all.shape[1] // 2 - 1 if n_d else 0
+    rm = rows_all[:, 3:].reshape(n_d, n_mu, 2)
+    rect = isinstance(model, RectangleModel)
+    if rect and terms:
+        nw = np.stack([np.cos(_RECT_NORMAL_ANGLE), np.sin(_RECT_NORMAL_ANGLE)], axis=1)[r_edge]
+        s_cols = col[KEY_S] + _RECT_SIDE_INDEX[r_edge]
+    elif terms:
+        l_col_of = np.full(model.n_edges, -1, dtype=np.int64)
+        for j in edges_used:
+            l_col_of[j] = col[L(j)]
+        r_l_cols = l_col_of[r_edge][:, None] + np.arange(2)
+    m_col = col[mkeys[0]] if mkeys else 0
+    n_rows = n_e * n_o + n_d
 
     def error(this: gtsam.CustomFactor, v: gtsam.Values, H: Any) -> FloatArray:
         want = H is not None
-        parts: list[FloatArray] = []
-        blocks: list[tuple[int, int, FloatArray]] = []  # (row, key index, block)
-        row = 0
-        if odometry is not None:
-            e, Hs = _odometry_residual(odometry[0], k, odometry[2], v, want)
-            parts.append(e * inv_sigma)
-            for q, Jq in enumerate(Hs):
-                blocks.append((row, q, Jq * inv_sigma[:, None]))
-            row += len(e)
-        for j, rows in dot_terms:
-            e, Hs = _dot_residual(model, X(k), j, rows, mount, v, want, rotation)
-            parts.append(e)
-            if want:
-                qk = [X(k), *model.dot_keys(j), *mkeys]
-                for q, Jq in zip(qk, Hs, strict=True):
-                    blocks.append((row, col[q], Jq))
-            row += len(e)
-        if want:
-            mats = [np.zeros((n_rows, d)) for d in dims]
-            for r0, i, Jq in blocks:
-                mats[i][r0 : r0 + len(Jq)] += Jq
-            for i, M in enumerate(mats):
-                H[i] = M
-        return np.concatenate(parts)
+        P = np.empty((len(pose_ids), 3))
+        for i, k in enumerate(pose_ids):
+            p = v.atPose2(X(k))
+            P[i] = p.x(), p.y(), p.theta()
+        J = np.zeros((n_rows, n_cols)) if want else None
+        out = np.empty(n_rows)
+        if n_e:
+            sd, st, cu = v.atVector(KEY_C)
+            pa, pb = P[ia], P[ib]
+            ca, sa = np.cos(pa[:, 2]), np.sin(pa[:, 2])
+            dx, dy = pb[:, 0] - pa[:, 0], pb[:, 1] - pa[:, 1]
+            h0, h1 = ca * dx + sa * dy, -sa * dx + ca * dy
+            phi = st * th_mid + cu * s_mid
+            cph, sph = np.cos(phi), np.sin(phi)
+            b0, b1 = (ds * cph).sum(axis=1), (ds * sph).sum(axis=1)
+            dth = wrap_angle(pb[:, 2] - pa[:, 2])
+            e = np.empty((n_e, n_o))
+            e[:, 0], e[:, 1] = h0 - sd * b0, h1 - sd * b1
+            e[:, 2] = wrap_angle(dth - (st * turn + cu * dist))
+            if has_gyro:
+                g = v.atVector(KEY_G)[0]
+                bias = np.array([v.atVector(B(s))[0] for s in segs])
+                e[:, 3] = wrap_angle(dth - g * g_turn + bias[g_seg] * g_dt)
+            out[: n_e * n_o] = (e * inv_sigma).ravel()
+            if J is not None:
+                cd, sn = np.cos(pb[:, 2] - pa[:, 2]), np.sin(pb[:, 2] - pa[:, 2])
+                Ja = np.zeros((n_e, n_o, 3))
+                Ja[:, 0, 0] = Ja[:, 1, 1] = Ja[:, 2, 2] = -1.0
+                Ja[:, 0, 2], Ja[:, 1, 2] = h1, -h0
+                Jb = np.zeros((n_e, n_o, 3))
+                Jb[:, 0, 0], Jb[:, 0, 1], Jb[:, 1, 0], Jb[:, 1, 1] = cd, -sn, sn, cd
+                Jb[:, 2, 2] = 1.0
+                if has_gyro:
+                    Ja[:, 3, 2], Jb[:, 3, 2] = -1.0, 1.0
+                w = inv_sigma[:, :, None]
+                J[o_rows[:, :, None], ja_cols[:, None, :]] = Ja * w
+                J[o_rows[:, :, None], jb_cols[:, None, :]] = Jb * w
+                # ∂p/∂calibration, as OdometryEdge.predict (minus: e = h − p)
+                px, py = -sph * ds, cph * ds
+                Jc = np.zeros((n_e, n_o, 3))
+                Jc[:, 0, 0], Jc[:, 1, 0] = -b0, -b1
+                Jc[:, 0, 1] = -sd * (px * th_mid).sum(axis=1)
+                Jc[:, 1, 1] = -sd * (py * th_mid).sum(axis=1)
+                Jc[:, 0, 2] = -sd * (px * s_mid).sum(axis=1)
+                Jc[:, 1, 2] = -sd * (py * s_mid).sum(axis=1)
+                Jc[:, 2, 1], Jc[:, 2, 2] = -turn, -dist
+                c = col[KEY_C]
+                J[: n_e * n_o, c : c + 3] = (Jc * w).reshape(n_e * n_o, 3)
+                if has_gyro:
+                    J[o_rows[:, 3], seg_cols[g_seg]] = g_dt * inv_sigma[:, 3]
+                    J[o_rows[:, 3], col[KEY_G]] = -g_turn * inv_sigma[:, 3]
+        if n_d:
+            if rect:
+                alpha, dl = model.lines(v)
+            else:  # only this factor's edges: the others are not its keys
+                alpha, dl = np.zeros(model.n_edges), np.zeros(model.n_edges)
+                for j in edges_used:
+                    alpha[j], dl[j] = v.atVector(L(j))
+            tp = P[t_pose[row_term]]
+            a = alpha[r_edge]
+            cn, sn_ = np.cos(a), np.sin(a)
+            z0 = cn * tp[:, 0] + sn_ * tp[:, 1] - dl[r_edge]
+            cA, sA = np.cos(a - tp[:, 2]), np.sin(a - tp[:, 2])
+            A = rows_all[:, :3].copy()
+            if n_mu:
+                mu = np.concatenate([v.atVector(q) for q in mkeys])
+                A[:, 1:] += np.einsum("rqk,q->rk", rm, mu)
+            out[n_e * n_o :] = A[:, 0] * z0 + A[:, 1] * cA + A[:, 2] * sA
+            if J is not None:
+                a0 = A[:, 0]
+                tail = A[:, 1] * sA - A[:, 2] * cA  # ∂(u·(A1, A2))/∂θ_pose
+                J[d_rows[:, None], r_pose_cols] = np.stack([a0 * cA, a0 * sA, tail], axis=1)
+                if rect:
+                    w_pose = v.atPose2(KEY_W)
+                    rel_x, rel_y = tp[:, 0] - w_pose.x(), tp[:, 1] - w_pose.y()
+                    cw = col[KEY_W]
+                    J[d_rows, cw] = -a0 * nw[:, 0]
+                    J[d_rows, cw + 1] = -a0 * nw[:, 1]
+                    J[d_rows, cw + 2] = a0 * (-sn_ * rel_x + cn * rel_y) - tail
+                    J[d_rows, s_cols] = -0.5 * a0
+                else:
+                    jl0 = a0 * (-sn_ * tp[:, 0] + cn * tp[:, 1]) - tail
+                    J[d_rows[:, None], r_l_cols] = np.stack([jl0, -a0], axis=1)
+                if n_mu:
+                    zu = np.stack([cA, sA], axis=1)
+                    J[d_rows, m_col : m_col + n_mu] = np.einsum("rqk,rk->rq", rm, zu)
+        if J is not None:
+            for i in range(len(keys)):
+                H[i] = J[:, col0[i] : col0[i + 1]]
+        return out
 
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(n_rows), keys, error)
 
@@ -1167,7 +1306,7 @@ def solve_window_graph(
             if grouped:
                 _add_keyframe_factors(
                     graph, model, dots, edge_of, weights / rng_sigma**2, odo_terms, n,
-                    wc.calibrate_mount, rotation,
+                    wc.calibrate_mount, rotation, block=wc.factor_block_keyframes,
                 )  # fmt: skip
             else:
                 _add_dot_factors(
@@ -1442,10 +1581,10 @@ def _window_prior(model: WindowModel, values: gtsam.Values) -> gtsam.NonlinearFa
 
 def _odometry_terms(
     config: Config, edges: list[OdometryEdge], gyro: GyroData | None, n: int
-) -> list[tuple[OdometryEdge, FloatArray, tuple[float, float, int] | None]]:
+) -> list[OdometryTerm]:
     """Per keyframe edge below n: the edge, its σ (along, lateral, θ[, gyro θ]) and gyro data."""
     wc, ad = config.window, config.adjust
-    out: list[tuple[OdometryEdge, FloatArray, tuple[float, float, int] | None]] = []
+    out: list[OdometryTerm] = []
     for a, e in enumerate(edges[: n - 1]):
         s_xy = np.sqrt(wc.odometry_sigma_along_per_sqrt_m**2 * e.path + wc.odometry_floor_m**2)
         s_th = np.sqrt(
@@ -1590,15 +1729,18 @@ def _add_keyframe_factors(
     dots: AnchoredDots,
     edge_of: IntArray,
     info: FloatArray,
-    odometry: Sequence[tuple[OdometryEdge, FloatArray, tuple[float, float, int] | None]],
+    odometry: Sequence[OdometryTerm],
     n: int,
     mount: bool = False,
     rotation: bool = False,
     k0: int = 0,
+    block: int = 1,
 ) -> None:
-    """One ``_keyframe_factor`` per keyframe k0 ≤ k < n: its odometry edge and dot summaries.
+    """``_block_factor``s over keyframes k0 ≤ k < n: their odometry edges and dot summaries.
 
-    ``odometry[k − k0]`` is keyframe k's edge (``k0 > 0``: the live sliding window).
+    ``odometry[k − k0]`` is keyframe k's edge (``k0 > 0``: the live sliding
+    window). Blocks end at multiples of ``block`` keyframes (absolute indices),
+    so a sliding window that cuts at such a multiple never splits a factor.
     """
     ok = np.flatnonzero((edge_of >= 0) & (info > 0) & (dots.key >= k0) & (dots.key < n))
     extra = dots.mount_columns(mount, rotation) if (mount or rotation) else None
@@ -1613,12 +1755,19 @@ def _add_keyframe_factors(
         lat = extra[grp] if extra is not None else None
         rows = _summary_rows(dots.offset[grp], info[grp], "quadratic", lat)
         terms.setdefault(int(dots.key[grp[0]]), []).append((int(edge_of[grp[0]]), rows))
-    for k in range(k0, n):
-        odo = odometry[k - k0] if k - k0 < len(odometry) else None
-        dt = terms.get(k, [])
-        if odo is None and not dt:
-            continue
-        graph.add(_keyframe_factor(model, k, odo, dt, mount, rotation))
+    block = max(int(block), 1)
+    a = k0
+    while a < n:
+        b = min((a // block + 1) * block, n)
+        items = []
+        for k in range(a, b):
+            odo = odometry[k - k0] if k - k0 < len(odometry) else None
+            dt = terms.get(k, [])
+            if odo is not None or dt:
+                items.append((k, odo, dt))
+        if items:
+            graph.add(_block_factor(model, items, mount, rotation))
+        a = b
 
 
 def _shape(

@@ -25,7 +25,9 @@ Sliding window (``window_keyframes``, 150 by default; 0: all keyframes, the
 behaviour before). A refresh optimises only the keyframes from ``first_active``
 on; the part before it is one ``LinearContainerFactor``: when more than
 ``window_keyframes + slide_keyframes`` keyframes are active, every factor on
-keyframes < N − ``window_keyframes`` (their grouped dot + odometry factors, the
+keyframes < N − ``window_keyframes``, rounded up to a multiple of
+``window.factor_block_keyframes`` so that no block factor straddles the cut
+(their grouped dot + odometry factors, the
 X₀ prior, the previous summary) and on the bias segments only they use is
 linearised at the refresh's solution and those variables are eliminated
 (``eliminatePartialSequential``: the Schur complement). What remains is the
@@ -461,7 +463,7 @@ class LiveWindowGraph:
             odo_terms = _odometry_terms(self.config, edges[k0:], g_act, N - k0)
             _add_keyframe_factors(
                 graph, model, dots, edge_of, active_w / rng_sigma**2, odo_terms, N,
-                wc.calibrate_mount, rotation, k0=k0,
+                wc.calibrate_mount, rotation, k0=k0, block=wc.factor_block_keyframes,
             )  # fmt: skip
         else:
             _add_dot_factors(
@@ -491,12 +493,19 @@ class LiveWindowGraph:
                 moved > self.relinearize_m or dcal > self.relinearize_calibration
             )
         # no slide when the next refresh re-summarises all anyway
+        # the cut falls on a block boundary, so a block factor never straddles it;
+        # rounded up, so at most ``window_keyframes`` stay active (the bound holds)
+        block = max(wc.factor_block_keyframes, 1)
+        k1 = -(-(N - self.window_keyframes) // block) * block
+        if k1 >= N:  # a window shorter than a block: keep more instead
+            k1 -= block
         if (
             not self._relinearize
             and self.window_keyframes > 0
             and N - k0 > self.window_keyframes + self.slide_keyframes
+            and k1 > k0
         ):
-            self._marginalize(graph, fixed, values, N - self.window_keyframes, gyro)
+            self._marginalize(graph, fixed, values, k1, gyro)
         self._values = values
         self._key_stamps = ks.copy()
         self.n_warm += 1
