@@ -432,7 +432,11 @@ def test_frame_aware_refreshes_while_driving_use_the_joint_estimator(tmp_path: P
     sink = FakeSink()
     rec = tmp_path / "live.mcap"
     opts = LiveOptions(window_thread=False, window_refresh_s=5.0)
-    res = LiveRunner(cfg, ReplaySource(path, None), sink=sink, record_path=rec, options=opts).run()
+    runner = LiveRunner(cfg, ReplaySource(path, None), sink=sink, record_path=rec, options=opts)
+    res = runner.run()
+    # the refreshes see each dot's measured drop below the laser, as the batch solve does
+    drop = runner._window_problem().dots.drop
+    assert drop is not None and np.ptp(drop) > 1e-3
     # one request per 5 s of data; the first ones come before the frame is seen well enough
     asked = int(res.data_span_s // 5.0)
     assert asked - 1 <= res.window_refreshes + res.window_failures <= asked

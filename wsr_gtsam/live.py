@@ -1157,7 +1157,10 @@ class LiveRunner:
             raise EstimationError("live window graph: fewer than 2 keyframes")
         mount = self.tracker.mount
         sensor = (float(mount.translation[0]), float(mount.translation[1]))
-        return problem_from_estimator(est, self.tracker.faces, sensor)
+        # as the batch solve (``solve_for_estimator``): each dot's drop below the laser
+        return problem_from_estimator(
+            est, self.tracker.faces, sensor, sensor_height_m=float(mount.translation[2])
+        )
 
     def _collect_window(self) -> None:
         """Publish finished frame-aware refreshes (sink stage "window_graph", /wsr/window)."""
