@@ -1159,7 +1159,7 @@ class LiveRunner:
         sensor = (float(mount.translation[0]), float(mount.translation[1]))
         # as the batch solve (``solve_for_estimator``): each dot's drop below the laser
         return problem_from_estimator(
-            est, self.tracker.faces, sensor, sensor_height_m=float(mount.translation[2])
+            est, self.tracker.face_arrays(), sensor, sensor_height_m=float(mount.translation[2])
         )
 
     def _collect_window(self) -> None:

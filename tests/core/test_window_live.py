@@ -136,3 +136,44 @@ def test_window_size_is_checked() -> None:
         LiveWindowGraph(preset("default"), window_keyframes=5)
     with pytest.raises(EstimationError, match="slide_keyframes"):
         LiveWindowGraph(preset("default"), window_keyframes=50, slide_keyframes=0)
+
+
+def test_snapshots_from_the_growing_arrays_equal_the_per_scan_ones() -> None:
+    """``FrameTracker.face_arrays()`` and the estimator's arrays: the same problem, frozen in time.
+
+    A live refresh snapshots the drive from append-only arrays (``core.buffers``)
+    on another thread: the problem must equal the one built from the per-scan
+    face points and the records, and stay unchanged while more data arrives.
+    """
+    cfg = preset("default")
+    with LogReader(RECORDING, cfg.topics) as reader:
+        mount, _ = mount_from(cfg, reader.mount)
+        est, tracker, _ = run_records([], cfg, mount)
+        sensor = (float(mount.translation[0]), float(mount.translation[1]))
+        h = float(mount.translation[2])
+        records = reader.records()
+        t0 = None
+        for r in records:
+            est.add(r)
+            t0 = r.stamp_ns if t0 is None else t0
+            if r.stamp_ns - t0 >= 20e9:
+                break
+        fast = problem_from_estimator(est, tracker.face_arrays(), sensor, sensor_height_m=h)
+        slow = problem_from_estimator(est, tracker.faces, sensor, sensor_height_m=h)
+        imu_t = np.array([m.stamp_ns for m in est.imu], dtype=np.int64)  # the records so far
+        imu_w = np.array([m.yaw_rate for m in est.imu])
+        frozen = {"odom": fast.odom_poses.copy(), "imu": np.asarray(fast.imu_yaw_rate).copy()}
+        for r in records:  # ten more seconds arrive after the snapshot
+            est.add(r)
+            if r.stamp_ns - t0 >= 30e9:
+                break
+    np.testing.assert_array_equal(fast.key_stamps_ns, slow.key_stamps_ns)
+    np.testing.assert_array_equal(fast.odom_poses, slow.odom_poses)
+    np.testing.assert_array_equal(fast.imu_stamps_ns, imu_t)
+    np.testing.assert_array_equal(fast.imu_yaw_rate, imu_w)
+    np.testing.assert_array_equal(fast.dots.offset, slow.dots.offset)
+    np.testing.assert_array_equal(fast.dots.drop, slow.dots.drop)
+    np.testing.assert_array_equal(fast.dots.side, slow.dots.side)
+    assert len(est.odometry().poses) > len(fast.odom_poses)  # the drive went on
+    np.testing.assert_array_equal(fast.odom_poses, frozen["odom"])
+    np.testing.assert_array_equal(fast.imu_yaw_rate, frozen["imu"])

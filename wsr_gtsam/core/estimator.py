@@ -41,6 +41,7 @@ import numpy as np
 import numpy.typing as npt
 
 from wsr_gtsam.config import Config, as_array
+from wsr_gtsam.core.buffers import Rows
 from wsr_gtsam.core.ekf import Ekf
 from wsr_gtsam.core.estimate import Estimate
 from wsr_gtsam.core.graph import (
@@ -106,11 +107,14 @@ class Estimator:
         self.truth: list[TruePose] = []
         self._S = as_array(config.adjust.S)
         self._r = np.array(config.adjust.r, dtype=float)
-        self._t: list[int] = []
-        self._x: list[FloatArray] = []
-        self._P: list[FloatArray] = []
-        self._y: list[FloatArray] = []
-        self._tw: list[FloatArray] = []
+        # full-rate streams as append-only arrays: snapshots cost O(1) (core.buffers)
+        self._t = Rows((), np.int64)
+        self._x = Rows((3,))
+        self._P = Rows((3, 3))
+        self._y = Rows((3,))
+        self._tw = Rows((2,))
+        self._imu_t = Rows((), np.int64)
+        self._imu_w = Rows(())
         self._last_stamp: dict[str, int] = {}
         self._dropped: dict[str, int] = {}
         self._counts = {"cmd_vel": 0, "odom": 0, "imu": 0, "scan": 0, "ground_truth": 0}
@@ -141,6 +145,8 @@ class Estimator:
             _finite(t.imu, stamp, accel_x=a[0], accel_y=a[1], accel_z=a[2])
             if self._accept("imu", t.imu, stamp, strict=False):
                 self.imu.append(record)
+                self._imu_t.append(stamp)
+                self._imu_w.append(record.yaw_rate)
                 self.ekf.add_imu(stamp, record.yaw_rate)  # gyro-aided EKF (default preset)
         elif isinstance(record, Scan):
             stamp = self._stamp(t.scan, record.stamp_ns)
@@ -242,9 +248,9 @@ class Estimator:
             self._last_opt = self.solver.pose(kf.k)
 
     def _flush_scans(self) -> None:
-        if self._handler is None or not self._t:
+        if self._handler is None or not len(self._t):
             return
-        now = self._t[-1]
+        now = int(self._t[-1])
         while self._scans:
             s = self._scans[0]
             end = s.stamp_ns + round(max(len(s.ranges) - 1, 0) * s.time_increment * 1e9)
@@ -256,19 +262,15 @@ class Estimator:
 
     def ekf_states(self) -> EkfStates:
         """Full-rate EKF states: stamps (M,), poses (M, 3), covariances (M, 3, 3)."""
-        return EkfStates(
-            np.array(self._t, dtype=np.int64),
-            np.array(self._x, dtype=float).reshape(-1, 3),
-            np.array(self._P, dtype=float).reshape(-1, 3, 3),
-        )
+        return EkfStates(self._t.view(), self._x.view(), self._P.view())
 
     def odometry(self) -> OdometryTrack:
         """Raw odometry at full rate (indexing as ``ekf_states``)."""
-        return OdometryTrack(
-            np.array(self._t, dtype=np.int64),
-            np.array(self._y, dtype=float).reshape(-1, 3),
-            np.array(self._tw, dtype=float).reshape(-1, 2),
-        )
+        return OdometryTrack(self._t.view(), self._y.view(), self._tw.view())
+
+    def imu_samples(self) -> tuple[IntArray, FloatArray]:
+        """Accepted gyro samples: stamps (ns) and yaw rates about base_link z (rad/s)."""
+        return self._imu_t.view(), self._imu_w.view()
 
     def stats(self) -> dict[str, float | int | str]:
         """Counters: messages, drops, EKF special cases, graph size, eq. 19 floors, loops."""
@@ -311,7 +313,7 @@ class Estimator:
         stats.update(solver=sol.solver, solver_iterations=sol.iterations, solver_error=sol.error)
         return Estimate(
             stamps_ns=np.array([kf.stamp_ns for kf in self.keyframes], dtype=np.int64),
-            measured=np.array([self._y[i] for i in idx]).reshape(-1, 3),
+            measured=self._y.view()[np.asarray(idx, dtype=np.int64)].reshape(-1, 3),
             ekf=np.array([kf.ekf for kf in self.keyframes]).reshape(-1, 3),
             optimized=sol.poses,
             covariances=sol.covariances,

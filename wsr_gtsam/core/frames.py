@@ -19,12 +19,14 @@ import numpy as np
 import numpy.typing as npt
 
 from wsr_gtsam.config import ScanConfig
+from wsr_gtsam.core.buffers import Rows
 from wsr_gtsam.core.dots import FrameDots, anchor_dots, place
 from wsr_gtsam.core.scan import (
     INVALID_REASONS,
     LEFT,
     RIGHT,
     ExtractionStats,
+    FaceArrays,
     FacePoints,
     frame_face_points,
     scan_points_base,
@@ -53,6 +55,10 @@ class FrameTracker:
         self.mount = mount
         self.config = config
         self.faces: list[FacePoints] = []
+        # the same points concatenated as they arrive: O(1) snapshots (face_arrays)
+        self._face_t = Rows((), np.int64)
+        self._face_xyz = Rows((3,))
+        self._face_side = Rows((), np.int8)
         self.n_scans = 0
         self.invalid: dict[str, int] = dict.fromkeys(INVALID_REASONS, 0)
         self._version = 0
@@ -66,7 +72,14 @@ class FrameTracker:
         faces = frame_face_points(points, self.config)
         if len(faces):
             self.faces.append(faces)
+            self._face_t.extend(faces.stamps_ns)
+            self._face_xyz.extend(faces.xyz)
+            self._face_side.extend(faces.side)
             self._version += 1
+
+    def face_arrays(self) -> FaceArrays:
+        """All face points so far, concatenated (read-only views, no copy)."""
+        return FaceArrays(self._face_t.view(), self._face_xyz.view(), self._face_side.view())
 
     @property
     def version(self) -> int:

@@ -85,6 +85,29 @@ class FacePoints:
         return len(self.xyz)
 
 
+@dataclass(frozen=True)
+class FaceArrays:
+    """The face points of many scans, concatenated in arrival order (base_link, m)."""
+
+    stamps_ns: IntArray  # (K,) ray instants
+    xyz: FloatArray  # (K, 3)
+    side: npt.NDArray[np.int8]  # (K,) +1 left, −1 right
+
+    def __len__(self) -> int:
+        return len(self.stamps_ns)
+
+    @classmethod
+    def of(cls, faces: Iterable[FacePoints]) -> FaceArrays:
+        faces = [f for f in faces if len(f)]
+        if not faces:
+            return cls(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0, np.int8))
+        return cls(
+            np.concatenate([f.stamps_ns for f in faces]).astype(np.int64),
+            np.concatenate([f.xyz for f in faces]),
+            np.concatenate([f.side for f in faces]).astype(np.int8),
+        )
+
+
 def _stamp_name(scan: Scan) -> str:
     return f"scan at stamp {scan.stamp_ns} ns"
 

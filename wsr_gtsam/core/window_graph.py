@@ -134,6 +134,7 @@ from wsr_gtsam.config import Config, as_array
 from wsr_gtsam.core.dots import interpolate_poses
 from wsr_gtsam.core.model import wrap as wrap_scalar
 from wsr_gtsam.core.model import wrap_angle
+from wsr_gtsam.core.scan import FaceArrays
 from wsr_gtsam.errors import EstimationError, InputError
 
 log = logging.getLogger(__name__)
@@ -1858,7 +1859,7 @@ def _polygon_side_std(
 
 def problem_from_estimator(
     estimator: Any,
-    faces: Sequence[Any],
+    faces: Sequence[Any] | FaceArrays,
     sensor_base_xy: tuple[float, float],
     loops: Sequence[LoopMeasurement] = (),
     *,
@@ -1868,8 +1869,9 @@ def problem_from_estimator(
 
     Keyframes and their initial values are the estimator's (EKF) keyframes; dots
     are anchored through the full-rate EKF states; the raw odometry and the IMU
-    samples come from the estimator too. ``faces`` are ``core.scan.FacePoints``;
-    with ``sensor_height_m`` (the laser's base_link z) each dot carries its drop
+    samples come from the estimator too. ``faces`` are ``core.scan.FacePoints``
+    or, cheaper for a growing drive, ``FrameTracker.face_arrays()``; with
+    ``sensor_height_m`` (the laser's base_link z) each dot carries its drop
     below the laser, else the nominal one is assumed.
     """
     kfs = estimator.keyframes
@@ -1879,26 +1881,24 @@ def problem_from_estimator(
     odo = estimator.odometry()
     key_stamps = np.array([kf.stamp_ns for kf in kfs], dtype=np.int64)
     key_poses = np.array([kf.ekf for kf in kfs], dtype=float).reshape(-1, 3)
-    faces = [f for f in faces if len(f)]
-    if not faces:
+    fa = faces if isinstance(faces, FaceArrays) else FaceArrays.of(faces)
+    if not len(fa):
         raise EstimationError("window graph: no frame dots (no scan saw the frame's face)")
-    st = np.concatenate([f.stamps_ns for f in faces])
-    xy = np.concatenate([f.xy for f in faces])
-    sd = np.concatenate([f.side for f in faces])
+    st = fa.stamps_ns
     inside = (st >= ekf.stamps_ns[0]) & (st <= ekf.stamps_ns[-1])
     drop = None
     if sensor_height_m is not None:
-        drop = (sensor_height_m - np.concatenate([f.z for f in faces]))[inside]
+        drop = sensor_height_m - fa.xyz[inside, 2]
     dots = anchor_dots(
-        st[inside], xy[inside], sd[inside], sensor_base_xy, ekf.stamps_ns, ekf.poses, key_stamps,
-        drop_m=drop,
+        st[inside], fa.xyz[inside, :2], fa.side[inside], sensor_base_xy, ekf.stamps_ns, ekf.poses,
+        key_stamps, drop_m=drop,
     )  # fmt: skip
-    imu = list(estimator.imu)
-    imu_t = np.array([m.stamp_ns for m in imu], dtype=np.int64) if len(imu) >= 2 else None
-    imu_w = np.array([m.yaw_rate for m in imu], dtype=float) if len(imu) >= 2 else None
-    if imu_t is not None and np.any(np.diff(imu_t) <= 0):
+    imu_t, imu_w = estimator.imu_samples()
+    if len(imu_t) < 2:
+        imu_t = imu_w = None
+    elif np.any(np.diff(imu_t) <= 0):
         keep = np.concatenate([[True], np.diff(imu_t) > 0])
-        imu_t, imu_w = imu_t[keep], imu_w[keep] if imu_w is not None else None
+        imu_t, imu_w = imu_t[keep], imu_w[keep]
     return WindowProblem(
         key_stamps_ns=key_stamps,
         key_poses=key_poses,
@@ -1923,7 +1923,7 @@ def solve_for_estimator(
     tracker.require_faces()
     mount = tracker.mount
     problem = problem_from_estimator(
-        estimator, tracker.faces, tuple(mount.translation[:2]),
+        estimator, tracker.face_arrays(), tuple(mount.translation[:2]),
         sensor_height_m=float(mount.translation[2]),
     )  # fmt: skip
     loops: list[LoopMeasurement] = []
