@@ -45,6 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.provenance import code_version
 from wsr_gtsam.config import preset
 from wsr_gtsam.core.window_graph import problem_from_estimator
 from wsr_gtsam.core.window_live import LiveWindowEstimate, LiveWindowGraph
@@ -278,6 +279,7 @@ def main() -> None:
     )
     load = os.getloadavg()[0]
     text += f"\nLoad average (1 min) at the end of the run: {load:.1f} on {os.cpu_count()} cores.\n"
+    text += f"Code: {code_version()}.\n"
     print(text)
     if not args.quick:
         RESULTS.write_text(text, encoding="utf-8")

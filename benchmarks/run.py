@@ -36,6 +36,7 @@ from benchmarks.graphs import (
     save_case,
     simulated_case,
 )
+from benchmarks.provenance import code_version
 from benchmarks.solvers import LABELS, SOLVERS, available, g2o_loop_is_exact, window_applicable
 from benchmarks.worker import REPEAT_BUDGET_S
 from wsr_gtsam.config import preset
@@ -92,7 +93,7 @@ def machine() -> dict[str, str]:
         "numpy": np.__version__,
         "scipy": scipy.__version__,
     }
-    out["code"] = _code_version()
+    out["code"] = code_version()
     for mod in ("pyceres", "g2o"):
         try:
             m = __import__(mod)
@@ -100,29 +101,6 @@ def machine() -> dict[str, str]:
         except Exception:
             out[mod] = "not installed"
     return out
-
-
-def _code_version() -> str:
-    """The commit the code ran from (``-dirty``: uncommitted library or benchmark
-    changes), or ``WSR_BENCH_CODE`` when run from an exported snapshot without git."""
-    import os
-
-    env = os.environ.get("WSR_BENCH_CODE")
-    if env:
-        return env
-    try:
-        sha = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "wsr_gtsam", "benchmarks"],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-        ).stdout.strip()
-    except OSError:
-        return "unknown"
-    return (sha + ("-dirty" if dirty else "")) if sha else "unknown"
 
 
 def _version(dist: str) -> str:

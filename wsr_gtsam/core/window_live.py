@@ -59,22 +59,24 @@ Left O(N) but cheap (numpy, not per-factor Python): the problem snapshot,
 placing and associating all dots, the gyro integration, ``_fixed_factors``.
 
 Measured (``benchmarks/live_window_refresh.py``, ``benchmarks/results/``;
-shared 2-core machine, ratios of one run; taken before the mount rotation
-joined ``default``: three more columns per dot summary, same factor count):
+shared 2-core machine, ratios of one run; with the mount rotation, 16
+keyframes per block factor and the append-only snapshot arrays):
 
-* A simulated 10-lap drive (585 s, 1331 keyframes), refreshed every 1 s of
-  data on data time by both: the sliding refresh optimises ≤ 212 variables
-  throughout (the full one up to 1359); refresh alone ≈ 175 ms at every drive
-  length (latency minus snapshot, medians per minute), total latency median
-  204 ms at 3 min → 292 ms at 10 min, never over 1 s (max 593 ms); the full
-  one 391 → 1709 ms, over 1 s in 238 of 574 refreshes from ≈ 5 min on. What
-  still grows is the problem snapshot (``problem_from_estimator``, 31 → 114
-  ms, outside this module). Corners within 0.13 mm of the full refresh
-  throughout, 0 re-summaries.
+* A simulated 10-lap drive (573 s, 1331 keyframes), refreshed every 1 s of
+  data on data time by both: the sliding refresh optimises ≤ 219 variables
+  throughout (the full one up to 1395); latency (snapshot + refresh) median
+  52 ms at 2–3 min → 108 ms at 9–10 min, max 208 ms; the full one 90 → 379
+  ms, max 511 ms. The snapshot (``problem_from_estimator``) grows 1 → 24 ms
+  (anchoring every dot); the rest of the growth is this module's O(N) numpy
+  (placing and associating all dots, the gyro integration). Corners within
+  0.15 mm of the full refresh throughout, 0 re-summaries. Before the block
+  factors and the snapshot arrays (same benchmark, an earlier run): sliding
+  204 → 292 ms median, max 593 ms; full 391 → 1709 ms, over 1 s in 238 of
+  574 refreshes.
 * The bundled recording at ``--rate 1.0`` on the thread: 1.86 refreshes per s
-  of data sliding, 1.85 full (the 0.5 s request period caps both), latency
-  median / p99 141 / 323 ms against 206 / 645 ms; last refresh 0.08 mm
-  (corner RMS) from the end-of-run batch window.
+  of data, sliding and full alike (the 0.5 s request period caps both),
+  latency median / p99 49 / 97 ms sliding, 59 / 134 ms full; last refresh
+  0.11 mm (corner RMS) from the end-of-run batch window.
 
 Before the sliding window (the full warm refresh, ``window_keyframes=0``; the
 bundled 3-lap recording, 179 s, 402 keyframes; load ≈ 6):
