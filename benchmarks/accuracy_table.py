@@ -10,7 +10,9 @@ The bound: optimised sides ≤ 3 mm and corners ≤ 5 mm RMS, optimised better
 than EKF, EKF no worse than measured. The NEES-style check divides each error by
 the σ the graph reports: ``side z²`` is the mean of (error/σ)² over the sides,
 ``corner NEES`` the mean of eᵀΣ⁻¹e / 2 over the corners — both ≈ 1 when the
-reported uncertainty is right, ≫ 1 when it is overconfident.
+reported uncertainty is right, ≫ 1 when it is overconfident. ``heading z²``
+is the same for the window's turn against the truth (the best-fit rotation of
+the matched corners) over the heading σ the graph reports.
 
     .venv/bin/python -m benchmarks.accuracy_table [--seeds 10] [--jobs 2] [--out FILE]
 
@@ -130,6 +132,14 @@ def run_one(scenario: Scenario, seed: int, config: Config) -> dict[str, Any]:
         out["corner_nees"] = float(
             np.mean([ei @ np.linalg.solve(ci, ei) / 2 for ei, ci in zip(e, cov, strict=True)])
         )
+        # the window's turn against the truth (best-fit rotation of the matched corners)
+        # and the σ the graph reports for its heading
+        t_c = np.roll(tr, -k, axis=0)
+        a, b = t_c - t_c.mean(axis=0), est_c - est_c.mean(axis=0)
+        turn = float(np.arctan2(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]), np.sum(a * b)))
+        out["heading_err"] = turn
+        out["heading_std"] = float(wg.shape.heading_std_rad)
+        out["heading_z2"] = (turn / wg.shape.heading_std_rad) ** 2
     return out
 
 
@@ -149,8 +159,9 @@ def table(rows: Sequence[dict[str, Any]], seeds: Sequence[int]) -> str:
         "worse than any stage with a window in `opt < EKF ≤ meas.`",
         "",
         "| window | runs | measured corner | EKF corner | opt. side worst / mean | "
-        "opt. corner worst / mean | opt < EKF ≤ meas. | side z² | corner NEES | window solve s |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "opt. corner worst / mean | opt < EKF ≤ meas. | side z² | corner NEES | heading z² | "
+        "window solve s |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     all_ok = True
     for sc in SCENARIOS:
@@ -179,18 +190,38 @@ def table(rows: Sequence[dict[str, Any]], seeds: Sequence[int]) -> str:
         lines.append(
             f"| {sc.name} | {len(good)}/{len(rs)} | {mm(ms)} | {mm(ec)} | {mm(os_)} | {mm(oc)} | "
             f"{order_ok}/{len(good)} | {np.nanmean(col('side_z2')):.2f} | "
-            f"{np.nanmean(col('corner_nees')):.2f} | {np.nanmean(col('window_s')):.2f} |"
-            + ("" if ok else " **over the bound**")
+            f"{np.nanmean(col('corner_nees')):.2f} | {np.nanmean(col('heading_z2')):.2f} | "
+            f"{np.nanmean(col('window_s')):.2f} |" + ("" if ok else " **over the bound**")
         )
     lines += [
         "",
         f"Bound (sides ≤ 3 mm, corners ≤ 5 mm on every run): {'met' if all_ok else 'NOT met'}.",
     ]
+    over = [
+        r
+        for r in rows
+        if not r["error"]
+        and (r.get("optimized_side", 0.0) > 0.003 or r.get("optimized_corner", 0.0) > 0.005)
+    ]
+    if over:
+        lines += [
+            "",
+            "Runs over the bound, with the window's turn against the truth (best-fit "
+            "rotation of the matched corners) and the heading σ the graph reports:",
+            "",
+        ] + [
+            f"- {r['scenario']} seed {r['seed']}: side {1e3 * r['optimized_side']:.1f} mm, "
+            f"corners {1e3 * r['optimized_corner']:.1f} mm; turned "
+            f"{1e3 * r.get('heading_err', np.nan):+.1f} mrad, σ "
+            f"{1e3 * r.get('heading_std', np.nan):.1f} mrad "
+            f"({r.get('heading_err', np.nan) / r.get('heading_std', np.nan):+.1f}σ)"
+            for r in over
+        ]
     if not all_ok:
         lines += [
             "",
-            "What keeps a run over, measured per seed: the module docstring of "
-            '`wsr_gtsam/core/window_graph.py` ("What limits harsh").',
+            "What keeps a run over, measured per seed: `benchmarks/results/harsh_limit.md` "
+            '(and the module docstring of `wsr_gtsam/core/window_graph.py`, "What limits").',
         ]
     failures = [r for r in rows if r["error"]]
     if failures:

@@ -241,10 +241,21 @@ def test_clutter_rejected_and_far_side_used(solved: wg.WindowGraphResult) -> Non
     assert all(n > 0 for n in a.per_edge)
 
 
-def test_uncertainty_is_reported(solved: wg.WindowGraphResult) -> None:
+def _longer_side_heading(corners: np.ndarray) -> float:
+    e = [corners[(i + 1) % len(corners)] - corners[i] for i in range(len(corners))]
+    j = int(np.argmax([np.hypot(*v) for v in e]))
+    return float(np.arctan2(e[j][1], e[j][0]))
+
+
+def test_uncertainty_is_reported(lap: Synth, solved: wg.WindowGraphResult) -> None:
     sh = solved.shape
     assert sh.sides_std_m.shape == (2,) and np.all(sh.sides_std_m > 0)
     assert sh.corners_std_m.shape == (4, 2) and np.all(sh.corners_std_m > 0)
+    # the heading's σ (W θ's marginal), and the error it should cover
+    assert 0 < sh.heading_std_rad < 0.01
+    true_heading = _longer_side_heading(lap.corners)
+    err = (sh.heading_rad - true_heading + np.pi / 2) % np.pi - np.pi / 2
+    assert abs(err) < 4 * sh.heading_std_rad + 1e-4
     assert solved.covariances.shape == (len(solved.poses), 3, 3)
     assert np.all(np.linalg.eigvalsh(solved.covariances) > 0)
 
@@ -272,6 +283,7 @@ def test_polygon_model_on_the_same_data(lap: Synth) -> None:
     _, rms = corner_errors(res.shape, lap.corners)
     assert rms < 0.005
     assert np.all(res.shape.sides_std_m > 0)
+    assert 0 < res.shape.heading_std_rad < 0.01  # the longest edge's α_j marginal
 
 
 def test_lateral_mount_offset_is_estimated() -> None:

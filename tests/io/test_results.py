@@ -26,6 +26,7 @@ from wsr_gtsam.io.results import (
     read_result_folder,
     read_tum,
     read_window_json,
+    shape_from_dict,
     validate_window,
     window_document,
     window_schema,
@@ -215,6 +216,23 @@ def test_window_document_validates_and_round_trips(tmp_path: Path) -> None:
     assert read_window_json(p) == json.loads(json.dumps(doc))
 
 
+def test_heading_std_round_trips_and_may_be_absent() -> None:
+    shape = dataclasses.replace(FakeShape(), heading_std_rad=0.0025)
+    doc = window_document(estimate=make_estimate(), shapes_by_stage={"optimized": shape})
+    validate_window(doc)
+    back = shape_from_dict(doc["stages"]["optimized"])
+    assert back is not None and back.heading_std_rad == 0.0025
+    # a window.json written before the key existed still reads (σ unknown)
+    doc["stages"]["optimized"].pop("heading_std_rad")
+    doc["shape"].pop("heading_std_rad", None)
+    validate_window(doc)
+    old = shape_from_dict(doc["stages"]["optimized"])
+    assert old is not None and np.isnan(old.heading_std_rad)
+    doc["shape"]["heading_std_rad"] = -1.0
+    with pytest.raises(ResultError, match="shape"):
+        validate_window(doc)
+
+
 @pytest.mark.parametrize(
     ("mutate", "key"),
     [
@@ -292,6 +310,7 @@ def test_result_folder_round_trip(tmp_path: Path) -> None:
         assert shape is not None and isinstance(shape, WindowShapeLike)
         np.testing.assert_array_equal(shape.corners, FakeShape().corners)
         assert np.isnan(shape.sides_std_m[1])
+        assert np.isnan(shape.heading_std_rad)  # not estimated: null, read back as NaN
     assert back.truth_corners is not None and back.truth_corners.shape == (4, 2)
 
 

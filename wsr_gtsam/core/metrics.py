@@ -80,6 +80,9 @@ class WindowShapeLike(Protocol):
     @property
     def uncertainty_method(self) -> str: ...
 
+    @property
+    def heading_std_rad(self) -> float: ...  # σ of heading_rad; NaN when not estimated
+
 
 @dataclass(frozen=True)
 class StageError:

@@ -85,6 +85,7 @@ class WindowShape:
     n_dots: int
     uncertainty_method: str
     loss_scale_m: float = 0.0  # robust scale the fit settled at (> nominal: twisted outline)
+    heading_std_rad: float = float("nan")  # σ of heading_rad (the window graph's marginal)
 
     @property
     def edge_lengths_m(self) -> FloatArray:

@@ -93,60 +93,18 @@ Choices, and the measurements behind them (``benchmarks/results/``):
   graph by default (``window.loop_factors``): the window already ties the laps,
   and the ICP offsets of EKF-placed local clouds were a few mm off.
 
-What limits ``harsh`` (0.9 × 1.8 m, 3 laps; simulator truth). Attribution by
-re-simulating with one harsh error group at the ``paper`` value (same seeds;
-corners, seeds 100/107/108, before the mount rotation and 10 s segments):
-harsh 10.1/9.6/9.0 mm; no bracket error 6.6/4.3/4.4; no bracket yaw 8.3/5.8/5.0;
-no roll 9.8/7.6/9.6; no pitch 9.7/8.8/7.9; paper-level random laser noise (the
-bent bracket kept) 9.9/10.0/9.2 but every side within 1 mm. So the corners
-were mostly the bracket (its −10 mrad yaw first), the short long side (−2 to
-−3.4 mm) the far faces under 1 % range noise: dots placed by the true poses sit
-−2.6 to −3.2 mm inward beyond 1.5 m on seeds 100/101/107, −0.6 mm on 108, of
-which the bracket roll's sideways shift is ~1.5 mm. The rotation variable
-recovers yaw −8.3 to −10.1 mrad (truth −10) and pitch 2–8 (truth 8) on seeds
-100–109; roll comes out 10–24 mrad (truth 10): it also takes up the far faces'
-inward bias. What is left is the window's placement about the start, not its
-shape: X0 is tied to the window only by the first ~15 s (a 0.29 m straight
-with ±0.18 rad of operator wiggle, then a turn), so a bias or slip error there
-carries the whole window with it (seed 100: keyframe headings follow the gyro
-chain's error to +5–6 mrad by 15 s and the window turns +6.7 mrad with them;
-+7 mm along the first straight after a slip at 3 s). The reported σ does not
-cover that (corner NEES ≈ 3 on harsh).
-
-Measured again on seeds 100–109 (re-solving each seed's captured problem, same
-data): the window's heading is the limit, and the graph's own marginal says so.
-σ(W θ) = 2.5–2.7 mrad on every seed, and the heading errors divided by it are
-+2.7 (seed 100), −1.3 to +1.3 on the rest (RMS 1.1): seed 100 is a 2.7σ draw,
-not a modelling bias. The corners of a window turned by δ about X0 move by
-about 1.22 m · δ RMS here, so 5 mm needs |δ| < 4.1 mrad, i.e. 1.6σ: about 1 seed
-in 10 is expected over. σ(W θ) is carried by keyframe 24's heading (t = 10 s,
-σ 3.0 mrad, correlation 0.86 with W θ): the first bias segment (σ 0.26 mrad/s,
-correlation −0.61) over ~10 s before the long straight, plus the gyro's white
-noise (5e-4 rad/√s: 1.6 mrad by 10 s). A 10 s still start
-(``DriverParams.hold_start_s``, a what-if, not the benchmark) leaves σ(W θ) at
-2.6 mrad (corners worst 6.0, mean 3.0 mm over the same seeds): driving starts
-in the next bias segment, 0.32 mrad/s of walk away. Seed 100 with oracle
-inputs: the true gyro bias 7.41 mm; the true gyro scale (+ the slip model
-below) 7.46; the true mount rotation (+ slip model) 5.98; a perfect gyro 6.16,
-with the slip model 4.33. Settings, seed 100 corners (harsh mean where it
-moved): X0 prior K = 1e-12 7.36; ``odometry_sigma_along_per_sqrt_m`` 1.5 / 6 /
-10 mm 7.57 / 7.05 / 7.51 (3.16 / 3.48 / 3.92); ``stage_m`` 1 / 3 7.35 / 7.37;
-``initial_gate_m`` 0.05 / 0.15 7.30 / 7.33; ``mount_rotation_prior_sigma_rad``
-0.005 / 0.05 7.66 / 7.30; ``gyro_scale_prior_sigma`` 0.005 7.36;
-``gyro_bias_walk`` 5e-5 / 2e-4 7.49 (4.03) / 7.16; ``rounds`` 5 7.27;
-``dot_sigma_m`` 3 / 4 mm 6.97 / 7.18; ``adjust`` σ_θ / 3 11.3; the slip model
-below with ``gyro_floor_rad`` 5e-5, 2.5 s bias segments and σ_θ 0.03 rad/√m,
-0.01 rad/√rad 6.85. The early dots are used (96–98 % associated in every time
-bin). The slip at 3 s is a one-wheel traction-loss event (keyframe edges 3–4:
-odometry 6.0 + 2.0 mm too long, heading +73 / +27 mrad against the gyro): it
-shows as a wheel–gyro heading discrepancy Δ, and the over-count is (b/2)|Δ|
-(measured 0.074–0.082 m/rad, b/2 = 0.08 m). Correcting those edges by
-(b/2)|Δ| (|Δ| > 20 mrad after a robust fit of odometry turn on gyro turn,
-distance and time) and widening their lateral/heading σ by Δ: seed 100 7.33 →
-7.22 mm (its +7 mm along-track error had partly cancelled the rotation's),
-harsh mean 3.23 → 3.10, worst other seed 4.39; seeds 100–104 of the five
-paper-noise windows identical (no edge flagged). Not kept: it does not bring
-seed 100 under the bound.
+What limits ``harsh`` (0.9 × 1.8 m, 3 laps; simulator truth; the measurements
+are in ``benchmarks/results/harsh_limit.md``). The bracket's bent mount (its
+−10 mrad yaw first) made most of the corner error until the rotation variable;
+the far faces under 1 % range noise set the long side (−2 to −3 mm). What is
+left is the window's heading about the start pose, and the graph knows it only
+to σ 2.5–2.7 mrad (its own marginal of W θ): X0 is tied to the window only by
+the first ~10 s (a 0.29 m straight with ±0.18 rad of operator wiggle, then a
+turn), through the first gyro-bias segment and the gyro's white noise. A turn
+δ moves these corners by ≈ 1.22 m·δ RMS, so 5 mm needs |δ| < 4.1 mrad ≈ 1.6σ:
+about one seed in ten lands over (seed 100: +6.7 mrad, 2.7σ; the others within
+±1.3σ, heading z² ≈ 1 — consistent, not biased). No setting, and no oracle
+input short of a perfect gyro plus a slip model, brings it inside.
 
 Pure math: no files, no ROS messages, no Rerun.
 """
@@ -1840,6 +1798,7 @@ def _shape(
         # heading of the longer side, in (−π/2, π/2]
         heading = w.theta() + (0.0 if order[1] == 0 else np.pi / 2)
         heading = float(wrap(2 * heading) / 2)
+        heading_std = float(np.sqrt(marginals.marginalCovariance(KEY_W)[2, 2]))
         center = np.array([w.x(), w.y()])
     else:
         sides = np.linalg.norm(np.roll(corners, -1, axis=0) - corners, axis=1)
@@ -1848,6 +1807,8 @@ def _shape(
         j = int(np.argmax(sides))
         e = corners[(j + 1) % len(corners)] - corners[j]
         heading = float(wrap(2 * np.arctan2(e[1], e[0])) / 2)
+        # the longest edge's direction is its normal's α_j turned by π/2: the same σ
+        heading_std = float(np.sqrt(marginals.marginalCovariance(L(j))[0, 0]))
     return WindowShape(
         kind=model.kind,  # type: ignore[arg-type]
         corners=corners,
@@ -1860,6 +1821,7 @@ def _shape(
         corners_std_m=corners_std,
         n_dots=int(inl.sum()),
         uncertainty_method="joint marginals of the window graph (GTSAM)",
+        heading_std_rad=heading_std,
     )
 
 

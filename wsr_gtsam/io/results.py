@@ -129,6 +129,7 @@ class StoredShape:
     corners_std_m: FloatArray
     n_dots: int
     uncertainty_method: str
+    heading_std_rad: float = float("nan")
 
 
 @dataclass(frozen=True)
@@ -397,6 +398,7 @@ def shape_to_dict(shape: WindowShapeLike, what: str = "shape") -> dict[str, Any]
         "corners_std_m": _nullable(shape.corners_std_m),
         "n_dots": int(shape.n_dots),
         "uncertainty_method": str(shape.uncertainty_method),
+        "heading_std_rad": _num(shape.heading_std_rad),
     }
 
 
@@ -614,6 +616,10 @@ def shape_from_dict(d: Mapping[str, Any]) -> StoredShape | None:
         corners_std_m=_arr(d["corners_std_m"]).reshape(-1, 2),
         n_dots=int(d["n_dots"]),
         uncertainty_method=str(d["uncertainty_method"]),
+        # optional: files written before it have no such key
+        heading_std_rad=float("nan")
+        if d.get("heading_std_rad") is None
+        else float(d["heading_std_rad"]),
     )
 
 
