@@ -539,7 +539,7 @@ def test_anchor_dots_places_back_exactly() -> None:
     dxy = rng.normal(size=(30, 2))
     d = wg.anchor_dots(dstamp, dxy, np.ones(30), (0.0, 0.0), ts, poses, keys)
     at = wg.interpolate_poses(ts, poses, dstamp)
-    expect = wg._place(at, np.arange(30), dxy)
+    expect = wg.place_dots(at, np.arange(30), dxy)
     got = d.world(wg.interpolate_poses(ts, poses, keys))
     np.testing.assert_allclose(got, expect, atol=1e-12)
     assert np.all(keys[d.key] <= dstamp)

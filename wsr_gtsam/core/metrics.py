@@ -136,7 +136,8 @@ def match_corners(estimated: npt.ArrayLike, truth: npt.ArrayLike) -> tuple[int, 
     return k, rms[k]
 
 
-def _ccw(c: FloatArray) -> FloatArray:
+def counter_clockwise(c: FloatArray) -> FloatArray:
+    """Corners ``c`` (M, 2) in counter-clockwise order (reversed if clockwise)."""
     return c if signed_area(c) > 0 else c[::-1].copy()
 
 
@@ -144,8 +145,8 @@ def corner_errors(
     shape: WindowShapeLike, truth_corners: npt.ArrayLike
 ) -> tuple[tuple[float, ...], float]:
     """Signed side errors (in ``shape.sides_m`` order) and corner RMS (m) of one shape."""
-    est = _ccw(_as_corners(shape.corners, "estimated corners"))
-    truth = _ccw(_as_corners(truth_corners, "true corners"))
+    est = counter_clockwise(_as_corners(shape.corners, "estimated corners"))
+    truth = counter_clockwise(_as_corners(truth_corners, "true corners"))
     k, rms = match_corners(est, truth)
     matched = np.roll(truth, -k, axis=0)
     true_edges = edge_lengths(matched)

@@ -125,6 +125,7 @@ import numpy.typing as npt
 
 from wsr_gtsam.config import Config, as_array
 from wsr_gtsam.core.dots import interpolate_poses
+from wsr_gtsam.core.metrics import counter_clockwise
 from wsr_gtsam.core.model import wrap as wrap_scalar
 from wsr_gtsam.core.model import wrap_angle
 from wsr_gtsam.core.scan import FaceArrays
@@ -247,7 +248,7 @@ class AnchoredDots:
         if rotation is not None and np.any(rotation != 0):
             g = self.mount_columns(False, True).reshape(len(self.key), 3, 2)
             off = off + np.einsum("dqk,q->dk", g, np.asarray(rotation, dtype=float))
-        return _place(poses, self.key, off)
+        return place_dots(poses, self.key, off)
 
     def select(self, mask: npt.NDArray[np.bool_]) -> AnchoredDots:
         return AnchoredDots(
@@ -257,7 +258,7 @@ class AnchoredDots:
         )  # fmt: skip
 
 
-def _place(poses: FloatArray, key: IntArray, offset: FloatArray) -> FloatArray:
+def place_dots(poses: FloatArray, key: IntArray, offset: FloatArray) -> FloatArray:
     p = poses[key]
     c, s = np.cos(p[:, 2]), np.sin(p[:, 2])
     return np.stack(
@@ -1155,18 +1156,12 @@ class WindowGraphResult:
 # --------------------------------------------------------------------------- solve
 
 
-def _make_model(kind: str, n_corners: int) -> WindowModel:
+def make_window_model(kind: str, n_corners: int) -> WindowModel:
     if kind == "rectangle":
         if n_corners != 4:
             raise EstimationError(f"rectangle window with {n_corners} corners")
         return RectangleModel()
     return PolygonModel(n_corners)
-
-
-def _ccw(c: FloatArray) -> FloatArray:
-    x, y = c[:, 0], c[:, 1]
-    area = 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
-    return c if area > 0 else c[::-1].copy()
 
 
 def solve_window_graph(
@@ -1214,12 +1209,12 @@ def solve_window_graph(
     else:
         corners0 = np.asarray(initial_corners, dtype=float)
         kind = initial_kind or ("rectangle" if len(corners0) == 4 else "polygon")
-    corners0 = _ccw(corners0)
-    model = _make_model(kind, len(corners0))
+    corners0 = counter_clockwise(corners0)
+    model = make_window_model(kind, len(corners0))
 
     values = gtsam.Values()
     model.insert(values, corners0)
-    window_prior = _window_prior(model, values)
+    prior_on_window = window_prior(model, values)
     values.insert(KEY_C, np.array([1.0, 1.0, 0.0]))
     if wc.calibrate_mount:
         values.insert(KEY_M, np.zeros(1))
@@ -1263,15 +1258,15 @@ def solve_window_graph(
                     values.insert(B(sg), values.atVector(B(sg - 1)))
         if n_done > 0:
             for k in range(n_done, n):
-                poses_all[k] = _predict_pose(poses_all[k - 1], edges[k - 1], values, gyro, k - 1)
+                poses_all[k] = predict_pose(poses_all[k - 1], edges[k - 1], values, gyro, k - 1)
         for k in range(n):
             if not values.exists(X(k)):
                 values.insert(X(k), gtsam.Pose2(*poses_all[k]))
         # one factor per keyframe (odometry + its dots) unless a robust odometry loss is asked
         grouped = wc.summary == "quadratic" and wc.group_by_keyframe and wc.odometry_huber_k <= 0
-        fixed = _fixed_factors(problem, config, edges, gyro, n, grouped)
-        odo_terms = _odometry_terms(config, edges, gyro, n) if grouped else []
-        fixed.push_back(window_prior)
+        fixed = fixed_factors(problem, config, edges, gyro, n, grouped)
+        odo_terms = odometry_terms(config, edges, gyro, n) if grouped else []
+        fixed.push_back(prior_on_window)
         if rotation:
             fixed.add(
                 gtsam.PriorFactorVector(
@@ -1285,9 +1280,9 @@ def solve_window_graph(
         prev_edge: IntArray | None = None
         for rnd in range(n_rounds):
             full = poses_all.copy()
-            full[:n] = _poses(values, n)
-            xy = dots.world(full, _mount_of(values), _rotation_of(values))
-            orig = _place(full, dots.key, dots.origin)
+            full[:n] = poses_of(values, n)
+            xy = dots.world(full, mount_lateral_of(values), mount_rotation_of(values))
+            orig = place_dots(full, dots.key, dots.origin)
             frac = rnd / max(n_rounds - 1, 1)
             g_lo = min(wc.gate_m, wc.initial_gate_m)
             gate = wc.initial_gate_m * (g_lo / max(wc.initial_gate_m, 1e-9)) ** frac
@@ -1298,12 +1293,12 @@ def solve_window_graph(
             weights = np.where(ok, 1.0 / (1.0 + (np.nan_to_num(r) / scale) ** 2), 0.0)
             graph = gtsam.NonlinearFactorGraph(fixed)
             if grouped:
-                _add_keyframe_factors(
+                add_keyframe_factors(
                     graph, model, dots, edge_of, weights / rng_sigma**2, odo_terms, n,
                     wc.calibrate_mount, rotation, block=wc.factor_block_keyframes,
                 )  # fmt: skip
             else:
-                _add_dot_factors(
+                add_dot_factors(
                     graph, model, dots, edge_of, weights / rng_sigma**2, wc.summary,
                     rng_sigma, wc.loss_scale_m / wc.dot_sigma_m, wc.calibrate_mount, rotation,
                 )  # fmt: skip
@@ -1318,15 +1313,15 @@ def solve_window_graph(
             log.debug(
                 "window graph stage %d round %d: %d dots, %d changed", si, rnd, ok.sum(), changed
             )
-        poses_all[:n] = _poses(values, n)
+        poses_all[:n] = poses_of(values, n)
         n_done = n
 
     t_solve = time.perf_counter() - t_start
-    poses = _poses(values, N)
-    xy = dots.world(poses, _mount_of(values), _rotation_of(values))
-    orig = _place(poses, dots.key, dots.origin)
+    poses = poses_of(values, N)
+    xy = dots.world(poses, mount_lateral_of(values), mount_rotation_of(values))
+    orig = place_dots(poses, dots.key, dots.origin)
     _, r_final = associate(xy, orig, model.corners(values), np.inf)
-    r_final = np.where(edge_of >= 0, _signed_to(model, values, xy, edge_of), np.nan)
+    r_final = np.where(edge_of >= 0, signed_to_edges(model, values, xy, edge_of), np.nan)
     ok = edge_of >= 0
     stats.n_assigned = int(ok.sum())
     stats.n_gated = int((~ok).sum())
@@ -1487,15 +1482,15 @@ def _fit_kind(xy: FloatArray, config: Config) -> Any:
         raise EstimationError("; ".join([*errors, str(exc)])) from None
 
 
-def _mount_of(values: gtsam.Values) -> float:
+def mount_lateral_of(values: gtsam.Values) -> float:
     return float(values.atVector(KEY_M)[0]) if values.exists(KEY_M) else 0.0
 
 
-def _rotation_of(values: gtsam.Values) -> FloatArray | None:
+def mount_rotation_of(values: gtsam.Values) -> FloatArray | None:
     return np.asarray(values.atVector(KEY_R), dtype=float) if values.exists(KEY_R) else None
 
 
-def _poses(values: gtsam.Values, n: int) -> FloatArray:
+def poses_of(values: gtsam.Values, n: int) -> FloatArray:
     out = np.empty((n, 3))
     for k in range(n):
         p = values.atPose2(X(k))
@@ -1503,7 +1498,7 @@ def _poses(values: gtsam.Values, n: int) -> FloatArray:
     return out
 
 
-def _signed_to(
+def signed_to_edges(
     model: WindowModel, values: gtsam.Values, xy: FloatArray, edge: IntArray
 ) -> FloatArray:
     alpha, d = model.lines(values)
@@ -1532,7 +1527,7 @@ def _stage_ends(
     return [*ends, n]
 
 
-def _predict_pose(
+def predict_pose(
     prev: FloatArray, edge: OdometryEdge, values: gtsam.Values, gyro: GyroData | None, a: int
 ) -> FloatArray:
     """Keyframe a+1 from keyframe a by the calibrated odometry (heading from the gyro if any)."""
@@ -1549,7 +1544,7 @@ def _predict_pose(
     return np.array([nxt.x(), nxt.y(), nxt.theta()])
 
 
-def _window_prior(model: WindowModel, values: gtsam.Values) -> gtsam.NonlinearFactorGraph:
+def window_prior(model: WindowModel, values: gtsam.Values) -> gtsam.NonlinearFactorGraph:
     """Weak prior (1 m, 1 rad) on the window at its initial value: keeps unseen edges well-posed."""
     g = gtsam.NonlinearFactorGraph()
     if isinstance(model, RectangleModel):
@@ -1573,7 +1568,7 @@ def _window_prior(model: WindowModel, values: gtsam.Values) -> gtsam.NonlinearFa
     return g
 
 
-def _odometry_terms(
+def odometry_terms(
     config: Config, edges: list[OdometryEdge], gyro: GyroData | None, n: int
 ) -> list[OdometryTerm]:
     """Per keyframe edge below n: the edge, its σ (along, lateral, θ[, gyro θ]) and gyro data."""
@@ -1599,7 +1594,7 @@ def _odometry_terms(
     return out
 
 
-def _fixed_factors(
+def fixed_factors(
     problem: WindowProblem,
     config: Config,
     edges: list[OdometryEdge],
@@ -1617,7 +1612,7 @@ def _fixed_factors(
         )
     )
     if not grouped:
-        for a, (e, sig, gy) in enumerate(_odometry_terms(config, edges, gyro, n)):
+        for a, (e, sig, gy) in enumerate(odometry_terms(config, edges, gyro, n)):
             g.add(_odometry_factor(e, a, sig, gy, wc.odometry_huber_k))
     if wc.calibrate_mount:
         g.add(
@@ -1671,7 +1666,7 @@ def _fixed_factors(
     return g
 
 
-def _add_dot_factors(
+def add_dot_factors(
     graph: gtsam.NonlinearFactorGraph,
     model: WindowModel,
     dots: AnchoredDots,
@@ -1717,7 +1712,7 @@ def _add_dot_factors(
         )
 
 
-def _add_keyframe_factors(
+def add_keyframe_factors(
     graph: gtsam.NonlinearFactorGraph,
     model: WindowModel,
     dots: AnchoredDots,

@@ -7,7 +7,7 @@ keeps the previous solution (keyframes, window, calibration, gyro bias and
 scale) and, per refresh, only
 
 1. extends it: the new keyframes are predicted from the last solved one by the
-   calibrated odometry and the gyro (``_predict_pose``, as a batch stage does),
+   calibrated odometry and the gyro (``predict_pose``, as a batch stage does),
    new bias segments start at the previous one's value;
 2. re-associates every dot with the current window in one pass (old dots at the
    final gate ``window.gate_m``, dots of new keyframes at ``initial_gate_m``)
@@ -56,7 +56,7 @@ out and counted (``n_dropped``). Per refresh a bounded number of variables is
 optimised (``LiveWindowEstimate.n_variables``): at most ``window_keyframes +
 slide_keyframes`` + the refresh's new keyframes, plus ≈ 10 global variables.
 Left O(N) but cheap (numpy, not per-factor Python): the problem snapshot,
-placing and associating all dots, the gyro integration, ``_fixed_factors``.
+placing and associating all dots, the gyro integration, ``fixed_factors``.
 
 Measured (``benchmarks/live_window_refresh.py``, ``benchmarks/results/``;
 shared 2-core machine, ratios of one run; with the mount rotation, 16
@@ -110,6 +110,7 @@ import numpy as np
 import numpy.typing as npt
 
 from wsr_gtsam.config import Config
+from wsr_gtsam.core.metrics import counter_clockwise
 from wsr_gtsam.core.model import wrap_angle
 from wsr_gtsam.core.shape import WindowShape
 from wsr_gtsam.core.window_graph import (
@@ -125,23 +126,22 @@ from wsr_gtsam.core.window_graph import (
     WindowModel,
     WindowProblem,
     X,
-    _add_dot_factors,
-    _add_keyframe_factors,
-    _ccw,
-    _fixed_factors,
-    _make_model,
-    _mount_of,
-    _odometry_terms,
-    _place,
-    _poses,
-    _predict_pose,
-    _rotation_of,
-    _signed_to,
-    _window_prior,
+    add_dot_factors,
+    add_keyframe_factors,
     associate,
+    fixed_factors,
     gyro_data,
+    make_window_model,
+    mount_lateral_of,
+    mount_rotation_of,
     odometry_edges,
+    odometry_terms,
+    place_dots,
+    poses_of,
+    predict_pose,
+    signed_to_edges,
     solve_window_graph,
+    window_prior,
 )
 from wsr_gtsam.errors import EstimationError
 
@@ -281,10 +281,10 @@ class LiveWindowGraph:
 
     def _seed(self, problem: WindowProblem, t0: float) -> LiveWindowEstimate:
         res = solve_window_graph(problem, self.config)
-        model = _make_model(res.shape.kind, len(res.shape.corners))
+        model = make_window_model(res.shape.kind, len(res.shape.corners))
         values = gtsam.Values()
-        model.insert(values, _ccw(np.asarray(res.shape.corners, dtype=float)))
-        self._prior = _window_prior(model, values)
+        model.insert(values, counter_clockwise(np.asarray(res.shape.corners, dtype=float)))
+        self._prior = window_prior(model, values)
         values.insert(KEY_C, np.asarray(res.calibration, dtype=float))
         if self.config.window.calibrate_mount:
             values.insert(KEY_M, np.array([res.mount_lateral_m]))
@@ -348,7 +348,7 @@ class LiveWindowGraph:
         grouped: bool,
         values: gtsam.Values,
     ) -> list[tuple[gtsam.NonlinearFactor, tuple[str, tuple[int, ...]]]]:
-        """``_fixed_factors`` without the ones already in the summary, each with its signature.
+        """``fixed_factors`` without the ones already in the summary, each with its signature.
 
         A factor on a summarised variable that is not in the summary arrived
         late: a loop from a summarised keyframe to an active one becomes a
@@ -359,7 +359,7 @@ class LiveWindowGraph:
         loops = list(problem.loops)
         if loops:
             problem = dataclasses.replace(problem, loops=())
-        fixed = _fixed_factors(problem, self.config, edges, gyro, n, grouped)
+        fixed = fixed_factors(problem, self.config, edges, gyro, n, grouped)
         out: list[tuple[gtsam.NonlinearFactor, tuple[str, tuple[int, ...]]]] = []
         for i in range(fixed.size()):
             f = fixed.at(i)
@@ -419,15 +419,15 @@ class LiveWindowGraph:
                 if not values.exists(B(sg)):
                     values.insert(B(sg), values.atVector(B(sg - 1)))
         poses = np.empty((N, 3))
-        poses[:n_old] = _poses(values, n_old)
+        poses[:n_old] = poses_of(values, n_old)
         for k in range(n_old, N):
-            poses[k] = _predict_pose(poses[k - 1], edges[k - 1], values, gyro, k - 1)
+            poses[k] = predict_pose(poses[k - 1], edges[k - 1], values, gyro, k - 1)
             values.insert(X(k), gtsam.Pose2(*poses[k]))
 
         dots = problem.dots
         rng_sigma = np.hypot(wc.dot_sigma_m, wc.dot_sigma_per_m * dots.range_m)
-        xy = dots.world(poses, _mount_of(values), _rotation_of(values))
-        orig = _place(poses, dots.key, dots.origin)
+        xy = dots.world(poses, mount_lateral_of(values), mount_rotation_of(values))
+        orig = place_dots(poses, dots.key, dots.origin)
         # the old keyframes sit near the answer already: the batch's final gate;
         # the new ones were predicted, so the wider first-round gate
         edge_of, r = associate(xy, orig, model.corners(values), max(wc.initial_gate_m, wc.gate_m))
@@ -462,13 +462,13 @@ class LiveWindowGraph:
                 g_act = dataclasses.replace(
                     gyro, turn=gyro.turn[k0:], dt=gyro.dt[k0:], segment=gyro.segment[k0:]
                 )
-            odo_terms = _odometry_terms(self.config, edges[k0:], g_act, N - k0)
-            _add_keyframe_factors(
+            odo_terms = odometry_terms(self.config, edges[k0:], g_act, N - k0)
+            add_keyframe_factors(
                 graph, model, dots, edge_of, active_w / rng_sigma**2, odo_terms, N,
                 wc.calibrate_mount, rotation, k0=k0, block=wc.factor_block_keyframes,
             )  # fmt: skip
         else:
-            _add_dot_factors(
+            add_dot_factors(
                 graph, model, dots, edge_of, active_w / rng_sigma**2, wc.summary,
                 rng_sigma, wc.loss_scale_m / wc.dot_sigma_m, wc.calibrate_mount, rotation,
             )  # fmt: skip
@@ -482,7 +482,7 @@ class LiveWindowGraph:
         opt = gtsam.LevenbergMarquardtOptimizer(graph, active, params)
         solved = opt.optimize()
         values.update(solved)
-        poses = _poses(values, N)
+        poses = poses_of(values, N)
         if not np.all(np.isfinite(poses)):
             raise EstimationError("live window graph: the warm solve diverged")
         error = float(graph.error(solved))
@@ -511,7 +511,7 @@ class LiveWindowGraph:
         self._values = values
         self._key_stamps = ks.copy()
         self.n_warm += 1
-        xy = dots.world(poses, _mount_of(values), _rotation_of(values))
+        xy = dots.world(poses, mount_lateral_of(values), mount_rotation_of(values))
         return LiveWindowEstimate(
             stamps_ns=ks.copy(),
             poses=poses,
@@ -593,7 +593,7 @@ def _quick_shape(
     """The solved window as a ``WindowShape`` without marginals (σ NaN), like ``_shape``."""
     corners = model.corners(values)
     m = len(corners)
-    res = np.where(edge_of >= 0, _signed_to(model, values, xy, edge_of), np.nan)
+    res = np.where(edge_of >= 0, signed_to_edges(model, values, xy, edge_of), np.nan)
     inl = (edge_of >= 0) & (weights > 0.5)
     rms = float(np.sqrt(np.mean(res[inl] ** 2))) if inl.any() else float("nan")
     edge_rms = np.array(
