@@ -950,7 +950,7 @@ def _block_factor(
     d_rows = n_e * n_o + np.arange(n_d, dtype=np.int64)
     r_pose_cols = pose_col[t_pose[row_term]][:, None] + cols3
     r_edge = t_edge[row_term]
-    n_mu = rows_all.shape[1] // 2 - 1 if n_d else 0
+    n_mu = sum(_key_dim(q) for q in mkeys)  # rows: (1, o, then a pair per mount dim)
     rm = rows_all[:, 3:].reshape(n_d, n_mu, 2)
     rect = isinstance(model, RectangleModel)
     if rect and terms:
