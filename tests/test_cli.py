@@ -197,3 +197,15 @@ def test_live_needs_a_source() -> None:
     assert res.exit_code == 2
     res = runner.invoke(app, ["live", "--replay", str(PAPER_LOG), "--rate", "fast"])
     assert res.exit_code == 2
+
+
+def test_the_summary_gives_the_heading_and_its_sigma_where_known(optimized) -> None:
+    preset, out, _, res = optimized
+    doc = json.loads((out / "window.json").read_text())
+    line = next(x for x in res.output.splitlines() if x.startswith("heading of the longest side"))
+    heading_deg = float(line.split(":")[1].split("°")[0])
+    assert heading_deg == pytest.approx(np.degrees(doc["shape"]["heading_rad"]), abs=0.01)
+    if preset == "paper":  # the fit of the dots reports no heading σ
+        assert "mrad" not in line and doc["shape"]["heading_std_rad"] is None
+    else:  # the window graph's marginal of the window's heading
+        assert 0 < doc["shape"]["heading_std_rad"] < 0.01 and "mrad" in line

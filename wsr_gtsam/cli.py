@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import math
 import sys
 import time
 from collections.abc import Callable
@@ -138,6 +139,9 @@ def _print_summary(result: Any) -> None:
     if opt.shape is not None:
         corners = "  ".join(f"({x:.3f}, {y:.3f})" for x, y in opt.shape.corners)
         out.print(f"corners (odom, m, counter-clockwise): {corners}")
+        h, h_std = opt.shape.heading_rad, opt.shape.heading_std_rad
+        sigma = f" ± {1e3 * h_std:.1f} mrad" if math.isfinite(h_std) else ""
+        out.print(f"heading of the longest side (odom): {math.degrees(h):.2f}°{sigma}")
     loops = ", ".join(f"({lp.s}→{lp.e})" for lp in est.loops) or "none"
     out.print(f"keyframes {est.n_keyframes}, loops {len(est.loops)}: {loops}")
     if result.truth_error:
