@@ -134,6 +134,31 @@ def test_sparse_far_face_is_chosen_by_height_not_by_lateral() -> None:
     np.testing.assert_allclose(np.sort(fp.y), [far - 0.025, far, far + 0.025])
 
 
+def test_a_frame_top_without_its_face_gives_no_face() -> None:
+    """Near frame hidden by the body: the band holds only the frame's top, no face to take.
+
+    In the drivers' lap test (0.15 m from the frame, 1.8° rays) the body hides the
+    near face on every straight; taking a point of the top as the face put a dot
+    1–5 cm outward of the edge and the window came out 1–1.5 cm long.
+    """
+    flat = [[0, 0.159, 0.030], [0, 0.171, 0.029], [0, 0.180, 0.032], [0, 0.188, 0.033]]
+    # one point 6 mm under the highest, but within the margin of the top's median
+    noisy = [[0, 0.158, 0.031], [0, 0.165, 0.034], [0, 0.183, 0.028], [0, 0.192, 0.031]]
+    far = [[0, -0.30, 0.004], [0, -0.30, 0.015], [0, -0.327, 0.026]]  # the opposite face
+    for top in (flat, noisy):
+        for cfg in (ScanConfig(), ScanConfig(min_cluster_points=1)):
+            points = _points_from(np.array(top + far))
+            fp = frame_face_points(points, cfg)
+            assert set(fp.side.tolist()) == {RIGHT}
+            assert np.isnan(fp.face_y_m[LEFT])
+            _assert_same_faces(fp, frame_face_points_reference(points, cfg))
+    # a lone far ray is still taken as that face (it may be all a far face gives)
+    lone = frame_face_points(
+        _points_from(np.array([[0, 1.6, 0.018]])), ScanConfig(min_cluster_points=1)
+    )
+    assert lone.face_y_m[LEFT] == pytest.approx(1.6)
+
+
 def test_synthetic_scans_give_face_points_on_the_true_face() -> None:
     corners = rectangle(0.9, 1.8)
     log = synthetic_log(corners, laps=1)

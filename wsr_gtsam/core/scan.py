@@ -182,21 +182,33 @@ def _sparse_face(lateral: FloatArray, z: FloatArray, margin: float) -> tuple[Int
 
     A far face gets a handful of rays with range noise of a centimetre; choosing
     among them by ``|y|`` keeps a lopsided subset (the far-face bias). The top of
-    the frame is the cluster's highest part, so the face is every point more than
-    ``margin`` (m) below the highest one, trimmed at 3 robust σ about its median:
-    a selection symmetric in the range noise. (A cluster without a top loses its
-    highest point; keeping high points "when no top is seen" biased far faces
-    outward by ~1 mm, as the top's inward-scattered rays then passed as face.)
+    the frame is the cluster's highest part: its points within ``margin`` (m) of
+    the highest one. The face is every point more than ``margin`` below the top's
+    median height, trimmed at 3 robust σ about its median: a selection symmetric
+    in the range noise. (A cluster without a top loses its highest point; keeping
+    high points "when no top is seen" biased far faces outward by ~1 mm, as the
+    top's inward-scattered rays then passed as face.)
+
+    The frame's top seen without its face (the body hides the near face on the
+    straights of the drivers' lap test: 0.15 m from the frame, 1.8° rays) is a
+    flat run of points: no face. Measured below the *highest* point, one of its
+    points 4–8 mm under a top scattered ±4 mm passed as face, and so did the
+    lowest one when none did: dots 1–5 cm outward of the edge that made that
+    window 1–1.5 cm too long. Below the top's median, and with no fallback but a
+    lone point (it may be all a far face gives), the lap's sides come within
+    2.5 mm; on the simulator's windows the corners move by < 0.1 mm.
     """
-    low = z < float(np.max(z)) - margin
+    high = z >= float(np.max(z)) - margin
+    low = z < float(np.median(z[high])) - margin
     cand = np.flatnonzero(low)
     if len(cand) == 0:
-        cand = np.array([int(np.argmin(z))], dtype=np.int64)
+        if len(z) > 1:  # a flat run: the frame's top, its face unseen
+            return cand, float("nan")
+        cand = np.zeros(1, dtype=np.int64)
+        low = np.ones(1, dtype=bool)
     y0 = float(np.median(lateral[cand]))
     t = max(3.0 * 1.4826 * float(np.median(np.abs(lateral[cand] - y0))), _MIN_FACE_TOL_M)
-    keep = low & (np.abs(lateral - y0) <= t)
-    keep[cand] = np.abs(lateral[cand] - y0) <= t  # the fallback candidate when none is low
-    idx = np.flatnonzero(keep)
+    idx = np.flatnonzero(low & (np.abs(lateral - y0) <= t))
     return idx, float(np.median(lateral[idx]))
 
 
@@ -399,13 +411,17 @@ def _sparse_face_seq(
 ) -> tuple[list[int], float]:
     """``_sparse_face`` on lists (same steps, same order of float operations)."""
     n = len(z)
-    z_cut = max(z) - margin
+    z_top = max(z) - margin
+    z_cut = _median_seq([v for v in z if v >= z_top]) - margin
     low = [v < z_cut for v in z]
-    cand = [i for i in range(n) if low[i]] or [min(range(n), key=z.__getitem__)]
+    cand = [i for i in range(n) if low[i]]
+    if not cand:
+        if n > 1:  # a flat run: the frame's top, its face unseen
+            return [], float("nan")
+        cand, low = [0], [True]
     y0 = _median_seq([lateral[i] for i in cand])
     t = max(3.0 * 1.4826 * _median_seq([abs(lateral[i] - y0) for i in cand]), _MIN_FACE_TOL_M)
-    in_cand = set(cand)
-    idx = [i for i in range(n) if (low[i] or i in in_cand) and abs(lateral[i] - y0) <= t]
+    idx = [i for i in range(n) if low[i] and abs(lateral[i] - y0) <= t]
     return idx, _median_seq([lateral[i] for i in idx])
 
 
