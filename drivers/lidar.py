@@ -147,22 +147,31 @@ def measures_to_scan(
 
     ``next_start_ns`` is the first measure of the next revolution: the scan's
     ``scan_time`` runs from the first measure to it. Angles: ROS = −clockwise.
-    The increment is the mean clockwise step over the revolution (the head turns
-    at a nearly constant rate); its sign is negative, see the module docstring.
+    A scan's angles are a line (``angle_min`` + i·``angle_increment``) while the
+    measured ones scatter about it (encoder teeth, motor ripple), so the line is
+    the least-squares fit to all of them, not the one through the first and last:
+    the first measure of a revolution is the first past 0°, always on the same
+    side of its slot, and anchoring the scan there turned every ray of it by that
+    measure's jitter (in the drivers' lap test −2.2 mrad on average, up to −9 mrad:
+    a roll of the scan plane that changed from scan to scan; 0.01 mrad with the
+    fit). The increment's sign is negative, see the module docstring.
     """
     n = len(angles_cw_deg)
     if n < 2:
         raise DeviceError(f"lidar: a revolution needs at least 2 measures, got {n}")
     a = np.radians(np.asarray(angles_cw_deg, dtype=float))
-    span = float(np.sum(np.mod(np.diff(a), 2.0 * math.pi)))  # unwrapped clockwise sweep
-    step = span / (n - 1)
+    # unwrapped clockwise sweep (the head turns one way), then the best line through it
+    sweep = np.concatenate([[0.0], np.cumsum(np.mod(np.diff(a), 2.0 * math.pi))])
+    slope, intercept = np.polyfit(np.arange(n, dtype=float), sweep, 1)
+    step = float(slope)
+    first = float(a[0] + intercept)
     t0 = int(stamps_ns[0])
     scan_time = max(0.0, (next_start_ns - t0) * 1e-9)
     ranges = np.asarray(distances_mm, dtype=np.float32) / np.float32(1000.0)
     ranges[ranges <= 0] = np.inf  # 0 mm = no return
     return Scan(
         stamp_ns=t0,
-        angle_min=float(-a[0]),
+        angle_min=float(-first),
         angle_increment=-step,
         time_increment=scan_time / n,
         scan_time=scan_time,

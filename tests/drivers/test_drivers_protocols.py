@@ -112,6 +112,26 @@ def test_measures_to_scan_converts_units_and_direction() -> None:
         measures_to_scan(angles_cw[:1], dist[:1], np.ones(1), stamps[:1], 1, 0.15, 12.0)
 
 
+def test_measures_to_scan_fits_the_angle_line_to_every_measure() -> None:
+    """The first measure of a revolution is the first past 0°: always late in its slot.
+
+    A scan anchored on it turns all its rays by that lateness; the least-squares
+    line through every measured angle does not.
+    """
+    n, step = 200, 1.8
+    rng = np.random.default_rng(3)
+    angles_cw = np.arange(n) * step + rng.uniform(-0.36, 0.36, n)
+    angles_cw[0] = 0.3  # just past 0°, as the device reports a new revolution
+    stamps = np.arange(n) * 500_000
+    scan = measures_to_scan(
+        angles_cw, np.full(n, 500.0), np.full(n, 47), stamps, n * 500_000, 0.15, 12.0
+    )
+    # the rays' angles scatter about the line by the jitter, not about a turned line
+    err = scan.angles + np.radians(angles_cw)
+    assert abs(np.mean(err[1:])) < 3e-4  # rad; anchored on measure 0: −3.2 mrad
+    assert scan.angle_increment == pytest.approx(-np.radians(step), rel=1e-3)
+
+
 def _laser_angle(dy: float, dz: float) -> float:
     """ROS laser angle of a ray going (dy, dz) in base_link with the default mount."""
     return math.atan2(dz, dy)  # laser x = base_link +y, laser y = base_link +z
