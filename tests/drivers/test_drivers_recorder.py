@@ -169,30 +169,31 @@ def test_wsr_optimize_turns_the_recording_into_the_emulated_window(
     res = CliRunner().invoke(app, ["optimize", str(lap.path), "--out", str(out), "--no-report"])
     assert res.exit_code == 0, res.output
     stages = json.loads((out / "window.json").read_text())["stages"]
-    # The default (frame-aware) preset runs without /imu: the window graph skips the gyro
-    # and places the window within a few cm. Raw odometry ("measured") drifts in heading
-    # (the paper noise preset), so only its sides are held to that.
+    # The default (frame-aware) preset runs without /imu: the window graph skips the gyro.
+    # Raw odometry ("measured") drifts in heading (the paper noise preset), so only its
+    # sides are held. Measured over eight recordings of this lap (the threads'
+    # interleaving is the host's, so each one differs): optimised sides −1.7 to +2.5 mm,
+    # corners within 4.2 mm; measured-stage sides −1.1 to +4.5 mm; the paper preset's
+    # −0.1 to +5.8 mm. The bounds leave about twice that for a loaded host. (They were
+    # 1.0–1.5 cm long while core.scan took the frame's top for the near face, which the
+    # body hides on the straights here: 0.15 m from the frame, 1.8° rays.)
     opt = stages["optimized"]
     assert opt["kind"] == "rectangle" and len(opt["corners"]) == 4
-    assert np.max(_corner_errors(np.array(opt["corners"]), truth)) < 0.03
-    # Known weakness, kept visible: on this short, IMU-less two-lap log of a small window the
-    # frame-aware estimate runs 1.0–1.5 cm long (the threads' interleaving is the host's, so
-    # it varies run to run); 2 cm, as for the measured stage, keeps the check meaningful
-    # without flaking.
-    assert np.sort(opt["sides_m"]) == pytest.approx(true_sides, abs=0.02)
+    assert np.max(_corner_errors(np.array(opt["corners"]), truth)) < 0.01
+    assert np.sort(opt["sides_m"]) == pytest.approx(true_sides, abs=0.005)
     # The drifted measured outline may be reported as a twisted quadrilateral (the fit picks
     # by residual): then the means of its opposite edges are held to the true sides.
     measured = stages["measured"]
     assert len(measured["corners"]) == 4
     assert _side_lengths(measured["kind"], measured["sides_m"]) == pytest.approx(
-        true_sides, abs=0.02
+        true_sides, abs=0.01
     )
     # The library call behind it, with the paper's method as published (it measures
     # the sides well; its placement drifts with the heading, DESIGN.md).
     result = optimize_log(lap.path, paper_config())
     shape = result.stages["optimized"].shape
     assert shape is not None and len(shape.corners) == 4
-    assert _side_lengths(shape.kind, shape.sides_m) == pytest.approx(true_sides, abs=0.02)
+    assert _side_lengths(shape.kind, shape.sides_m) == pytest.approx(true_sides, abs=0.012)
     assert result.window_graph is None  # the paper preset has no window graph
 
 
