@@ -1268,12 +1268,7 @@ def solve_window_graph(
         odo_terms = odometry_terms(config, edges, gyro, n) if grouped else []
         fixed.push_back(prior_on_window)
         if rotation:
-            fixed.add(
-                gtsam.PriorFactorVector(
-                    KEY_R, np.zeros(3),
-                    gtsam.noiseModel.Isotropic.Sigma(3, wc.mount_rotation_prior_sigma_rad),
-                )
-            )  # fmt: skip
+            fixed.add(mount_rotation_prior(config))
         in_stage = dots.key < n
         final = si == len(stages) - 1
         n_rounds = max(1, wc.rounds) if final else 1
@@ -1544,6 +1539,23 @@ def predict_pose(
     return np.array([nxt.x(), nxt.y(), nxt.theta()])
 
 
+def mount_rotation_prior(config: Config) -> gtsam.PriorFactorVector:
+    """Prior on the bracket's rotation error R: zero, σ ``mount_rotation_prior_sigma_rad``."""
+    sigma = config.window.mount_rotation_prior_sigma_rad
+    return gtsam.PriorFactorVector(KEY_R, np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, sigma))
+
+
+def residual_rms(
+    residual: FloatArray, edge_of: IntArray, inliers: npt.NDArray[np.bool_], n_edges: int
+) -> tuple[float, FloatArray]:
+    """RMS (m) of the inlier dots' residuals, overall and per edge (NaN without dots)."""
+
+    def rms(mask: npt.NDArray[np.bool_]) -> float:
+        return float(np.sqrt(np.mean(residual[mask] ** 2))) if mask.any() else float("nan")
+
+    return rms(inliers), np.array([rms(inliers & (edge_of == j)) for j in range(n_edges)])
+
+
 def window_prior(model: WindowModel, values: gtsam.Values) -> gtsam.NonlinearFactorGraph:
     """Weak prior (1 m, 1 rad) on the window at its initial value: keeps unseen edges well-posed."""
     g = gtsam.NonlinearFactorGraph()
@@ -1774,15 +1786,7 @@ def _shape(
 
     corners = model.corners(values)
     inl = (edge_of >= 0) & (weights > 0.5)
-    rms = float(np.sqrt(np.mean(residual[inl] ** 2))) if inl.any() else float("nan")
-    edge_rms = np.array(
-        [
-            float(np.sqrt(np.mean(residual[inl & (edge_of == j)] ** 2)))
-            if np.any(inl & (edge_of == j))
-            else float("nan")
-            for j in range(model.n_edges)
-        ]
-    )
+    rms, edge_rms = residual_rms(residual, edge_of, inl, model.n_edges)
     corners_std = np.sqrt(np.stack([corners_cov[:, 0, 0], corners_cov[:, 1, 1]], axis=1))
     if isinstance(model, RectangleModel):
         w = values.atPose2(KEY_W)

@@ -134,11 +134,13 @@ from wsr_gtsam.core.window_graph import (
     make_window_model,
     mount_lateral_of,
     mount_rotation_of,
+    mount_rotation_prior,
     odometry_edges,
     odometry_terms,
     place_dots,
     poses_of,
     predict_pose,
+    residual_rms,
     signed_to_edges,
     solve_window_graph,
     window_prior,
@@ -448,12 +450,7 @@ class LiveWindowGraph:
         rotation = wc.calibrate_mount_rotation
         if rotation:
             # as the batch adds it (``solve_window_graph``): a global prior, never summarised
-            graph.add(
-                gtsam.PriorFactorVector(
-                    KEY_R, np.zeros(3),
-                    gtsam.noiseModel.Isotropic.Sigma(3, wc.mount_rotation_prior_sigma_rad),
-                )
-            )  # fmt: skip
+            graph.add(mount_rotation_prior(self.config))
         for f in self._summary:
             graph.add(f)
         if grouped:
@@ -595,15 +592,7 @@ def _quick_shape(
     m = len(corners)
     res = np.where(edge_of >= 0, signed_to_edges(model, values, xy, edge_of), np.nan)
     inl = (edge_of >= 0) & (weights > 0.5)
-    rms = float(np.sqrt(np.mean(res[inl] ** 2))) if inl.any() else float("nan")
-    edge_rms = np.array(
-        [
-            float(np.sqrt(np.mean(res[inl & (edge_of == j)] ** 2)))
-            if np.any(inl & (edge_of == j))
-            else float("nan")
-            for j in range(m)
-        ]
-    )
+    rms, edge_rms = residual_rms(res, edge_of, inl, m)
     lengths = np.linalg.norm(np.roll(corners, -1, axis=0) - corners, axis=1)
     sides = (
         np.sort(np.asarray(values.atVector(KEY_S), dtype=float))
