@@ -1287,16 +1287,9 @@ def solve_window_graph(
             scale = wc.loss_scale_m * rng_sigma / wc.dot_sigma_m
             weights = np.where(ok, 1.0 / (1.0 + (np.nan_to_num(r) / scale) ** 2), 0.0)
             graph = gtsam.NonlinearFactorGraph(fixed)
-            if grouped:
-                add_keyframe_factors(
-                    graph, model, dots, edge_of, weights / rng_sigma**2, odo_terms, n,
-                    wc.calibrate_mount, rotation, block=wc.factor_block_keyframes,
-                )  # fmt: skip
-            else:
-                add_dot_factors(
-                    graph, model, dots, edge_of, weights / rng_sigma**2, wc.summary,
-                    rng_sigma, wc.loss_scale_m / wc.dot_sigma_m, wc.calibrate_mount, rotation,
-                )  # fmt: skip
+            add_window_factors(
+                graph, config, model, dots, edge_of, weights, rng_sigma, odo_terms, n, grouped
+            )
             opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params if final else coarse)
             values = opt.optimize()
             iterations += opt.iterations()
@@ -1722,6 +1715,39 @@ def add_dot_factors(
                 model, X(int(dots.key[grp[0]])), int(edge_of[grp[0]]), rows, None, mount, rotation
             )
         )
+
+
+def add_window_factors(
+    graph: gtsam.NonlinearFactorGraph,
+    config: Config,
+    model: WindowModel,
+    dots: AnchoredDots,
+    edge_of: IntArray,
+    weights: FloatArray,
+    rng_sigma: FloatArray,
+    odometry: Sequence[OdometryTerm],
+    n: int,
+    grouped: bool,
+    k0: int = 0,
+) -> None:
+    """The dot factors (IRLS ``weights``, σ ``rng_sigma`` per dot, m) of keyframes k0 ≤ k < n.
+
+    ``grouped``: with the odometry edges in block factors (``add_keyframe_factors``);
+    else separate dot factors (``add_dot_factors``), the odometry being elsewhere.
+    """
+    wc = config.window
+    info = weights / rng_sigma**2
+    rotation = wc.calibrate_mount_rotation
+    if grouped:
+        add_keyframe_factors(
+            graph, model, dots, edge_of, info, odometry, n, wc.calibrate_mount, rotation,
+            k0=k0, block=wc.factor_block_keyframes,
+        )  # fmt: skip
+    else:
+        add_dot_factors(
+            graph, model, dots, edge_of, info, wc.summary, rng_sigma,
+            wc.loss_scale_m / wc.dot_sigma_m, wc.calibrate_mount, rotation,
+        )  # fmt: skip
 
 
 def add_keyframe_factors(

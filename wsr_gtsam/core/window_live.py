@@ -126,8 +126,7 @@ from wsr_gtsam.core.window_graph import (
     WindowModel,
     WindowProblem,
     X,
-    add_dot_factors,
-    add_keyframe_factors,
+    add_window_factors,
     associate,
     fixed_factors,
     gyro_data,
@@ -460,15 +459,12 @@ class LiveWindowGraph:
                     gyro, turn=gyro.turn[k0:], dt=gyro.dt[k0:], segment=gyro.segment[k0:]
                 )
             odo_terms = odometry_terms(self.config, edges[k0:], g_act, N - k0)
-            add_keyframe_factors(
-                graph, model, dots, edge_of, active_w / rng_sigma**2, odo_terms, N,
-                wc.calibrate_mount, rotation, k0=k0, block=wc.factor_block_keyframes,
-            )  # fmt: skip
         else:
-            add_dot_factors(
-                graph, model, dots, edge_of, active_w / rng_sigma**2, wc.summary,
-                rng_sigma, wc.loss_scale_m / wc.dot_sigma_m, wc.calibrate_mount, rotation,
-            )  # fmt: skip
+            odo_terms = []
+        add_window_factors(
+            graph, self.config, model, dots, edge_of, active_w, rng_sigma, odo_terms, N,
+            grouped, k0=k0,
+        )  # fmt: skip
         active = gtsam.Values()
         for q in graph.keyVector():
             _copy_value(active, values, int(q))
