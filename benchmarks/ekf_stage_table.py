@@ -39,8 +39,8 @@ from benchmarks.accuracy_table import SCENARIOS as _ALL
 from benchmarks.accuracy_table import Scenario
 from wsr_gtsam.config import Config, default_config
 from wsr_gtsam.core.frames import place
+from wsr_gtsam.core.geometry import wrap
 from wsr_gtsam.core.metrics import truth_error
-from wsr_gtsam.core.model import wrap
 from wsr_gtsam.core.shape import fit_window
 from wsr_gtsam.errors import EstimationError
 from wsr_gtsam.records import TruePose

@@ -31,19 +31,18 @@ import numpy.typing as npt
 from wsr_gtsam.config import Config, preset
 from wsr_gtsam.core.dots import anchor_dots
 from wsr_gtsam.core.estimator import Estimator
+from wsr_gtsam.core.geometry import rot
 from wsr_gtsam.core.graph import BetweenEdge, LoopEdge, PoseGraph
 from wsr_gtsam.core.metrics import interpolate_poses
-from wsr_gtsam.core.model import rot
 from wsr_gtsam.core.scan import extract_faces
 from wsr_gtsam.errors import EstimationError, InputError
 from wsr_gtsam.records import Mount, Record, Scan, TruePose
+from wsr_gtsam.types import FloatArray
 
 if TYPE_CHECKING:
     from wsr_gtsam.sim.simulate import SimConfig
 
 log = logging.getLogger(__name__)
-
-FloatArray = npt.NDArray[np.float64]
 
 
 @dataclass

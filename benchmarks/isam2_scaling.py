@@ -27,13 +27,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import numpy.typing as npt
 
+from wsr_gtsam.core.geometry import compose, relative_pose
 from wsr_gtsam.core.graph import BetweenEdge, LoopEdge, PoseGraph
-from wsr_gtsam.core.model import compose, relative_pose
 from wsr_gtsam.core.solvers import IncrementalSolver
-
-FloatArray = npt.NDArray[np.float64]
+from wsr_gtsam.types import FloatArray
 
 RESULTS = Path(__file__).resolve().parent / "results" / "isam2_scaling.md"
 

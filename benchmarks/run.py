@@ -190,7 +190,7 @@ def score(
         and case.dots_offset is not None
         and case.truth_corners is not None
     ):
-        from wsr_gtsam.core.dots import compose_points
+        from wsr_gtsam.core.geometry import compose_points
         from wsr_gtsam.core.metrics import corner_errors
         from wsr_gtsam.core.shape import fit_window
 

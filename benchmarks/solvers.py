@@ -31,11 +31,11 @@ import numpy.typing as npt
 from wsr_gtsam.core.graph import BetweenEdge, LoopEdge, PoseGraph, tangent_covariance
 from wsr_gtsam.core.model import relative_pose_jacobians
 from wsr_gtsam.errors import EstimationError
+from wsr_gtsam.types import FloatArray
 
 if TYPE_CHECKING:
     from benchmarks.graphs import Case
 
-FloatArray = npt.NDArray[np.float64]
 
 SOLVERS: tuple[str, ...] = (
     "plain",

@@ -24,7 +24,7 @@ from pathlib import Path
 from drivers.base import Base, BaseConfig
 from drivers.clock import REAL_CLOCK, Clock
 from drivers.recorder import RecordingSummary, StopRecording, record
-from wsr_gtsam.core.model import wrap
+from wsr_gtsam.core.geometry import wrap
 from wsr_gtsam.errors import DeviceError
 from wsr_gtsam.records import Odometry
 

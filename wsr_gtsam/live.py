@@ -75,11 +75,10 @@ from wsr_gtsam.records import (
     TruePose,
     WindowTruth,
 )
+from wsr_gtsam.types import FloatArray, IntArray
 
 log = logging.getLogger(__name__)
 
-FloatArray = npt.NDArray[np.float64]
-IntArray = npt.NDArray[np.int64]
 
 PATH_TOPIC = "/wsr/path"
 DOTS_TOPIC = "/wsr/frame_dots"

@@ -17,7 +17,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 
 from wsr_gtsam.config import Config, TopicsConfig
 from wsr_gtsam.core.estimate import Calibration, Estimate
@@ -27,11 +26,10 @@ from wsr_gtsam.core.metrics import StageError, truth_error
 from wsr_gtsam.core.shape import WindowShape, fit_window, fit_window_mc
 from wsr_gtsam.errors import EstimationError
 from wsr_gtsam.records import Mount, Record, TruePose, WindowTruth
+from wsr_gtsam.types import FloatArray, IntArray
 
 log = logging.getLogger(__name__)
 
-FloatArray = npt.NDArray[np.float64]
-IntArray = npt.NDArray[np.int64]
 Progress = Callable[[float], None]
 """Called with the fraction (0–1) of the log's time span consumed so far."""
 

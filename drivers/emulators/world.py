@@ -45,8 +45,7 @@ from wsr_gtsam.sim.robot import RobotGeometry
 from wsr_gtsam.sim.scanner import _ray_boxes, rpy_matrix
 from wsr_gtsam.sim.scene import Scene, SceneKind, points_in_polygon
 from wsr_gtsam.sim.simulate import SimConfig
-
-FloatArray = npt.NDArray[np.float64]
+from wsr_gtsam.types import FloatArray
 
 
 @dataclass

@@ -11,11 +11,11 @@ from tests.core.synthetic_scans import _dist_to_outline, l_shape, rectangle, syn
 from wsr_gtsam.config import ScanConfig
 from wsr_gtsam.core.dots import (
     anchor_dots,
-    compose_points,
     interpolate_poses,
     near_side_mask,
     place,
 )
+from wsr_gtsam.core.geometry import compose_points
 from wsr_gtsam.core.scan import FacePoints, extract_faces
 from wsr_gtsam.errors import EstimationError, InputError
 from wsr_gtsam.records import Mount

@@ -22,7 +22,7 @@ from wsr_gtsam.core.ekf import (
     run_ekf,
     update_flat,
 )
-from wsr_gtsam.core.model import wrap
+from wsr_gtsam.core.geometry import wrap
 from wsr_gtsam.errors import InputError
 
 CFG = EkfConfig()  # §6.2: P0 = Q = R = 1e-3 I

@@ -11,6 +11,7 @@ from tests.core.test_window_graph import problem_of, synth
 from wsr_gtsam.config import default_config
 from wsr_gtsam.core import frame_loops as fl
 from wsr_gtsam.core import window_graph as wg
+from wsr_gtsam.core.geometry import relative_pose
 from wsr_gtsam.errors import EstimationError
 
 
@@ -86,12 +87,12 @@ def test_measured_loops_match_the_truth_and_beat_the_ekf(three_laps: tuple) -> N
     loops = fl.measure_loops(p, [], cfg)
     assert len(loops) >= 2
     for m in loops:
-        true_rel = fl._relative(ref[m.s], ref[m.e])
-        ekf_rel = fl._relative(p.key_poses[m.s], p.key_poses[m.e])
+        true_rel = relative_pose(ref[m.s], ref[m.e])
+        ekf_rel = relative_pose(p.key_poses[m.s], p.key_poses[m.e])
         err = np.hypot(*(np.array(m.relative[:2]) - true_rel[:2]))
         assert err < 0.005
         assert err < 0.2 * np.hypot(*(ekf_rel[:2] - true_rel[:2]))
-        assert abs(wg.wrap(m.relative[2] - true_rel[2])) < 0.02
+        assert abs(wg.wrap_angle(m.relative[2] - true_rel[2])) < 0.02
 
 
 def test_a_wrong_candidate_is_rejected(three_laps: tuple) -> None:

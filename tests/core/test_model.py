@@ -1,23 +1,19 @@
-"""Unicycle model (eq. 1–3), Jacobians A, B (eq. 8–9), g and its Jacobians (eq. 17–19)."""
+"""Unicycle model (eq. 1–3), Jacobians A, B (eq. 8–9), the Jacobians of g (eq. 17–19)."""
 
 from __future__ import annotations
 
-import gtsam
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from wsr_gtsam.core.geometry import compose, relative_pose, wrap
 from wsr_gtsam.core.model import (
-    compose,
     compose_jacobians,
     jacobian_A,
     jacobian_B,
-    relative_pose,
     relative_pose_jacobians,
     unicycle_step,
     world_difference,
-    wrap,
-    wrap_angle,
 )
 
 angles = st.floats(-50.0, 50.0, allow_nan=False)
@@ -37,19 +33,6 @@ def _num_jac(f, x0: np.ndarray, eps: float = 1e-6) -> np.ndarray:
     return np.array(cols).T
 
 
-@given(angles)
-def test_wrap_range_and_equivalence(a: float) -> None:
-    w = wrap(a)
-    assert -np.pi < w <= np.pi
-    assert np.isclose(np.cos(w), np.cos(a)) and np.isclose(np.sin(w), np.sin(a), atol=1e-9)
-
-
-def test_wrap_boundaries() -> None:
-    assert wrap(np.pi) == np.pi
-    assert wrap(-np.pi) == np.pi
-    assert np.allclose(wrap_angle(np.array([3 * np.pi, -3 * np.pi, 0.0])), [np.pi, np.pi, 0.0])
-
-
 def test_unicycle_step_hand_values() -> None:
     x = np.array([1.0, 2.0, np.pi / 2])
     out = unicycle_step(x, np.array([0.5, 0.2]), 2.0)
@@ -64,17 +47,6 @@ def test_jacobians_a_b_match_finite_differences(x, v, w, dt) -> None:
     B = _num_jac(lambda q: unicycle_step(x, q, dt), u)
     assert np.allclose(jacobian_A(x, u, dt), A, atol=1e-6)
     assert np.allclose(jacobian_B(x, u, dt), B, atol=1e-6)
-
-
-@settings(max_examples=50)
-@given(poses, poses)
-def test_relative_pose_is_pose2_between_and_compose_inverts_it(a, b) -> None:
-    d = relative_pose(a, b)
-    g = gtsam.Pose2(*a).between(gtsam.Pose2(*b))
-    assert np.allclose(d, [g.x(), g.y(), g.theta()], atol=1e-9)
-    back = compose(a, d)
-    assert np.allclose(back[:2], b[:2], atol=1e-9)
-    assert abs(wrap(back[2] - b[2])) < 1e-9
 
 
 @settings(max_examples=50)

@@ -8,8 +8,8 @@ import pytest
 from tests.core.synthetic import rectangle_laps
 from wsr_gtsam.config import preset
 from wsr_gtsam.core.estimator import Estimator
+from wsr_gtsam.core.geometry import wrap_angle
 from wsr_gtsam.core.graph import PoseGraph
-from wsr_gtsam.core.model import wrap_angle
 from wsr_gtsam.core.plain import paper_cost, solve_plain
 from wsr_gtsam.core.solvers import IncrementalSolver, solve_lm
 from wsr_gtsam.errors import EstimationError

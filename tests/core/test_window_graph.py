@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 
 from wsr_gtsam.config import default_config, paper_config
 from wsr_gtsam.core import window_graph as wg
+from wsr_gtsam.core.geometry import compose_points
 from wsr_gtsam.core.metrics import corner_errors
 from wsr_gtsam.errors import EstimationError, InputError
 
@@ -121,9 +122,9 @@ def synth(
             rates.append(dth_t / dt)
     true_stamps = (np.array(true_t) * NS).astype(np.int64)
     true_poses = np.array(true_p)
-    true_poses[:, 2] = wg.wrap(true_poses[:, 2])
+    true_poses[:, 2] = wg.wrap_angle(true_poses[:, 2])
     odom_poses = np.array(odo_p)
-    odom_poses[:, 2] = wg.wrap(odom_poses[:, 2])
+    odom_poses[:, 2] = wg.wrap_angle(odom_poses[:, 2])
     imu_rate = (
         np.array(rates) * (1 + gyro_scale)
         + gyro_bias
@@ -133,7 +134,7 @@ def synth(
     keys = [0]
     for i in range(1, len(odom_poses)):
         p, q = odom_poses[keys[-1]], odom_poses[i]
-        if np.hypot(*(q[:2] - p[:2])) >= keyframe_m or abs(wg.wrap(q[2] - p[2])) >= 0.1:
+        if np.hypot(*(q[:2] - p[:2])) >= keyframe_m or abs(wg.wrap_angle(q[2] - p[2])) >= 0.1:
             keys.append(i)
     key_stamps = true_stamps[keys]
     key_poses = odom_poses[keys]
@@ -539,7 +540,7 @@ def test_anchor_dots_places_back_exactly() -> None:
     dxy = rng.normal(size=(30, 2))
     d = wg.anchor_dots(dstamp, dxy, np.ones(30), (0.0, 0.0), ts, poses, keys)
     at = wg.interpolate_poses(ts, poses, dstamp)
-    expect = wg.place_dots(at, np.arange(30), dxy)
+    expect = compose_points(at[np.arange(30)], dxy)
     got = d.world(wg.interpolate_poses(ts, poses, keys))
     np.testing.assert_allclose(got, expect, atol=1e-12)
     assert np.all(keys[d.key] <= dstamp)

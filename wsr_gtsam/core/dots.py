@@ -22,11 +22,10 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from wsr_gtsam.core.geometry import compose_points, to_local
 from wsr_gtsam.core.scan import FacePoints
 from wsr_gtsam.errors import EstimationError, InputError
-
-FloatArray = npt.NDArray[np.float64]
-IntArray = npt.NDArray[np.int64]
+from wsr_gtsam.types import FloatArray, IntArray
 
 
 @dataclass(frozen=True)
@@ -95,22 +94,6 @@ def interpolate_poses(
     return out
 
 
-def compose_points(poses: FloatArray, local_xy: FloatArray) -> FloatArray:
-    """``pose ⊕ p`` row-wise: body-frame points (P, 2) → world (P, 2)."""
-    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
-    x = poses[:, 0] + c * local_xy[:, 0] - s * local_xy[:, 1]
-    y = poses[:, 1] + s * local_xy[:, 0] + c * local_xy[:, 1]
-    return np.stack([x, y], axis=1)
-
-
-def _to_local(poses: FloatArray, world_xy: FloatArray) -> FloatArray:
-    """``pose ⊖ p`` row-wise: world points (P, 2) → body frame (P, 2)."""
-    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
-    dx = world_xy[:, 0] - poses[:, 0]
-    dy = world_xy[:, 1] - poses[:, 1]
-    return np.stack([c * dx + s * dy, -s * dx + c * dy], axis=1)
-
-
 def anchor_dots(
     faces: Sequence[FacePoints],
     source_stamps_ns: npt.ArrayLike,
@@ -155,7 +138,7 @@ def anchor_dots(
     world = compose_points(interpolate_poses(st, ps, stamps), xy_b)
     k = np.searchsorted(kst, stamps, side="right") - 1
     k = np.clip(k, 0, len(kst) - 1)  # rays before the first keyframe hang on keyframe 0
-    offset = _to_local(kps[k], world)
+    offset = to_local(kps[k], world)
     return FrameDots(
         keyframe=k.astype(np.int64),
         offset=offset,

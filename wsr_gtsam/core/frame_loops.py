@@ -24,17 +24,15 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 from scipy.spatial import cKDTree
 
 from wsr_gtsam.config import Config
-from wsr_gtsam.core.model import wrap_angle as wrap
+from wsr_gtsam.core.geometry import compose_points, relative_pose, to_local, wrap_angle
 from wsr_gtsam.core.window_graph import LoopMeasurement, WindowProblem
 from wsr_gtsam.errors import EstimationError
+from wsr_gtsam.types import FloatArray
 
 log = logging.getLogger(__name__)
-
-FloatArray = npt.NDArray[np.float64]
 
 
 @dataclass(frozen=True)
@@ -48,18 +46,6 @@ class Alignment:
     n_pairs: int
     iterations: int
     converged: bool
-
-
-def _compose(T: FloatArray, p: FloatArray) -> FloatArray:
-    c, s = np.cos(T[2]), np.sin(T[2])
-    return np.stack([T[0] + c * p[:, 0] - s * p[:, 1], T[1] + s * p[:, 0] + c * p[:, 1]], axis=1)
-
-
-def _relative(a: FloatArray, b: FloatArray) -> FloatArray:
-    """Pose of b seen from a (``Pose2.between``)."""
-    c, s = np.cos(a[2]), np.sin(a[2])
-    d = b[:2] - a[:2]
-    return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], float(wrap(b[2] - a[2]))])
 
 
 def normals(points: FloatArray, radius_m: float = 0.03, min_neighbours: int = 4) -> FloatArray:
@@ -111,7 +97,7 @@ def align(
     reach_m = float(np.max(np.linalg.norm(mov, axis=1)))  # lever arm of a rotation step
     seen: set[int] = set()
     for it in range(1, iterations + 1):  # noqa: B007 (the count is reported)
-        m = _compose(T, mov)
+        m = compose_points(T, mov)
         dist, idx = tree.query(m)
         inl = dist < max_pair_m
         if inl.sum() < 5:
@@ -126,12 +112,12 @@ def align(
         J = np.column_stack([n[:, 0], n[:, 1], np.einsum("ij,ij->i", n, dm_dth)])
         Jw = J * (w / sigma_m**2)[:, None]
         dT = T - init
-        dT[2] = wrap(dT[2])
+        dT[2] = wrap_angle(dT[2])
         H = J.T @ Jw + P_inv
         g = Jw.T @ r + P_inv @ dT
         step = -np.linalg.solve(H, g)
         T = T + step
-        T[2] = float(wrap(T[2]))
+        T[2] = float(wrap_angle(T[2]))
         # converged when no dot moves by more than a small fraction of its noise;
         # nearest-neighbour pairs can also flip back and forth between two sets
         # (a 2-cycle of a few µm), which is converged for any use of the result
@@ -156,10 +142,7 @@ def local_cloud(problem: WindowProblem, k: int, radius_m: float) -> FloatArray:
     if not np.any(sel):
         return np.zeros((0, 2))
     world = dots.world(poses)[sel]
-    p = poses[k]
-    c, s = np.cos(p[2]), np.sin(p[2])
-    d = world - p[:2]
-    return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=1)
+    return to_local(poses[k], world)
 
 
 def measure_loop(problem: WindowProblem, s: int, e: int, config: Config) -> LoopMeasurement | None:
@@ -168,7 +151,7 @@ def measure_loop(problem: WindowProblem, s: int, e: int, config: Config) -> Loop
     poses = np.asarray(problem.key_poses, dtype=float)
     ref = local_cloud(problem, s, wc.loop_radius_m)
     mov = local_cloud(problem, e, wc.loop_radius_m)
-    init = _relative(poses[s], poses[e])
+    init = relative_pose(poses[s], poses[e])
     # the EKF's relative pose after a whole loop is only as good as its drift
     path = float(np.sum(np.linalg.norm(np.diff(poses[s : e + 1, :2], axis=0), axis=1)))
     sig_xy = 0.02 + wc.loop_drift_per_m * path
@@ -225,7 +208,7 @@ def find_loop_candidates(problem: WindowProblem, config: Config) -> list[tuple[i
         if path > max(lc.d_thr, 1.0):
             # V of eq. 15 with the paper's W ratio (3, 3, 0.5), as a distance in m
             d = poses[t - 2 : t + 1] - poses[s]
-            V = np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2 + wrap(d[:, 2]) ** 2 / 6.0)
+            V = np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2 + wrap_angle(d[:, 2]) ** 2 / 6.0)
             gate = wc.loop_gate_m + wc.loop_drift_per_m * path
             if V[1] < V[0] and V[1] < V[2] and V[1] < gate:
                 out.append((s, t - 1))

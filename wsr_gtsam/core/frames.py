@@ -16,7 +16,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import numpy.typing as npt
 
 from wsr_gtsam.config import ScanConfig
 from wsr_gtsam.core.buffers import Rows
@@ -33,9 +32,7 @@ from wsr_gtsam.core.scan import (
 )
 from wsr_gtsam.errors import EstimationError
 from wsr_gtsam.records import Mount, Scan
-
-FloatArray = npt.NDArray[np.float64]
-IntArray = npt.NDArray[np.int64]
+from wsr_gtsam.types import FloatArray, IntArray
 
 STAGES: tuple[str, ...] = ("measured", "ekf", "optimized")
 

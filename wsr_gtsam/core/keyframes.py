@@ -12,12 +12,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import numpy.typing as npt
 
 from wsr_gtsam.config import KeyframeConfig
-from wsr_gtsam.core.model import wrap
-
-FloatArray = npt.NDArray[np.float64]
+from wsr_gtsam.core.geometry import wrap
+from wsr_gtsam.types import FloatArray
 
 
 @dataclass(frozen=True, slots=True)

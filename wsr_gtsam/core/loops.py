@@ -28,14 +28,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import numpy.typing as npt
 
 from wsr_gtsam.config import AdjustConfig, LoopConfig, as_array
 from wsr_gtsam.core.estimate import Loop, LoopCandidate
 from wsr_gtsam.core.graph import loop_error
 from wsr_gtsam.core.model import compose_jacobians, world_difference
-
-FloatArray = npt.NDArray[np.float64]
+from wsr_gtsam.types import FloatArray
 
 
 @dataclass

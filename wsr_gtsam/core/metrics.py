@@ -33,10 +33,9 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 import numpy.typing as npt
 
-from wsr_gtsam.core.model import wrap_angle
+from wsr_gtsam.core.geometry import wrap_angle
 from wsr_gtsam.errors import EstimationError
-
-FloatArray = npt.NDArray[np.float64]
+from wsr_gtsam.types import FloatArray
 
 STAGES: tuple[str, str, str] = ("measured", "ekf", "optimized")
 """The three stages of the paper's Figure 11: (a) measurement, (b) EKF, (c) loop closure."""

@@ -1,29 +1,32 @@
 """Unicycle motion model of the window scanning robot (eq. 1–3) and its Jacobians (eq. 8–9).
 
 State ``x = (x, y, θ)`` in ``odom`` (m, m, rad), input ``u = (v, ω)`` (m/s, rad/s),
-``Δt`` in seconds. Angles are wrapped to (−π, π]. Also the relative-pose function
-``g`` of eq. 17/19 and its Jacobians, shared by the graph and the plain solver.
+``Δt`` in seconds. Angles are wrapped to (−π, π]. Also the Jacobians of the
+relative-pose function ``g`` of eq. 17/19 (itself in ``core.geometry``), shared by
+the graph and the plain solver.
 """
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
-import numpy.typing as npt
 
-FloatArray = npt.NDArray[np.float64]
+from wsr_gtsam.core.geometry import compose, relative_pose, rot, wrap, wrap_angle
+from wsr_gtsam.types import FloatArray
 
-
-def wrap_angle(a: float | FloatArray) -> float | FloatArray:
-    """Wrap angle(s) to (−π, π] (rad)."""
-    out = a - 2.0 * np.pi * np.ceil((np.asarray(a) - np.pi) / (2.0 * np.pi))
-    return float(out) if np.ndim(out) == 0 else out
-
-
-def wrap(a: float) -> float:
-    """Scalar ``wrap_angle`` (plain floats: the hot paths call it per message)."""
-    return math.pi - (math.pi - float(a)) % (2.0 * math.pi)
+# the geometry the motion model is written in, importable from here as before
+__all__ = [
+    "compose",
+    "compose_jacobians",
+    "jacobian_A",
+    "jacobian_B",
+    "relative_pose",
+    "relative_pose_jacobians",
+    "rot",
+    "unicycle_step",
+    "world_difference",
+    "wrap",
+    "wrap_angle",
+]
 
 
 def unicycle_step(x: FloatArray, u: FloatArray, dt: float) -> FloatArray:
@@ -45,24 +48,6 @@ def jacobian_B(x: FloatArray, u: FloatArray, dt: float) -> FloatArray:  # noqa: 
     """``B = ∂f/∂u`` of eq. 9 at (x, u)."""
     th = float(x[2])
     return np.array([[dt * np.cos(th), 0.0], [dt * np.sin(th), 0.0], [0.0, dt]])
-
-
-def rot(th: float) -> FloatArray:
-    """2×2 rotation matrix of angle ``th`` (rad)."""
-    c, s = np.cos(th), np.sin(th)
-    return np.array([[c, -s], [s, c]])
-
-
-def relative_pose(xa: FloatArray, xb: FloatArray) -> FloatArray:
-    """``g(x_a, x_b)`` of eq. 17: pose of b seen from a (= ``Pose2.between``), θ wrapped."""
-    dp = rot(float(xa[2])).T @ (np.asarray(xb[:2]) - np.asarray(xa[:2]))
-    return np.array([dp[0], dp[1], wrap(float(xb[2]) - float(xa[2]))])
-
-
-def compose(xa: FloatArray, d: FloatArray) -> FloatArray:
-    """``x_a ⊕ d``: the pose reached from ``x_a`` by the relative pose ``d`` (inverse of g)."""
-    p = np.asarray(xa[:2]) + rot(float(xa[2])) @ np.asarray(d[:2])
-    return np.array([p[0], p[1], wrap(float(xa[2]) + float(d[2]))])
 
 
 def compose_jacobians(xa: FloatArray, d: FloatArray) -> tuple[FloatArray, FloatArray]:

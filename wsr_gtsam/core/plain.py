@@ -13,13 +13,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import numpy.typing as npt
 
+from wsr_gtsam.core.geometry import rot, wrap, wrap_angle
 from wsr_gtsam.core.graph import PoseGraph, loop_error
-from wsr_gtsam.core.model import relative_pose_jacobians, rot, wrap, wrap_angle
+from wsr_gtsam.core.model import relative_pose_jacobians
 from wsr_gtsam.errors import EstimationError
-
-FloatArray = npt.NDArray[np.float64]
+from wsr_gtsam.types import FloatArray
 
 
 @dataclass(frozen=True)

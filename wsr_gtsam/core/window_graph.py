@@ -125,16 +125,14 @@ import numpy.typing as npt
 
 from wsr_gtsam.config import Config, as_array
 from wsr_gtsam.core.dots import interpolate_poses
+from wsr_gtsam.core.geometry import compose_points, rot, to_local, wrap, wrap_angle
 from wsr_gtsam.core.metrics import counter_clockwise
-from wsr_gtsam.core.model import wrap as wrap_scalar
-from wsr_gtsam.core.model import wrap_angle
 from wsr_gtsam.core.scan import FaceArrays
 from wsr_gtsam.errors import EstimationError, InputError
+from wsr_gtsam.types import FloatArray, IntArray
 
 log = logging.getLogger(__name__)
 
-FloatArray = npt.NDArray[np.float64]
-IntArray = npt.NDArray[np.int64]
 
 X = gtsam.symbol_shorthand.X
 L = gtsam.symbol_shorthand.L
@@ -157,19 +155,6 @@ _RECT_SIDE_INDEX = np.array([1, 0, 1, 0])
 _RECT_CORNER_SIGN = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
 
 Summary = Literal["quadratic", "stacked", "per_dot"]
-
-
-def wrap(a: Any) -> Any:
-    """``core.model.wrap_angle`` (one convention, (−π, π], for the whole project)."""
-    return wrap_angle(a)
-
-
-_wrap1 = wrap_scalar  # the factors call it thousands of times: plain-float version
-
-
-def _rot(theta: float) -> FloatArray:
-    c, s = np.cos(theta), np.sin(theta)
-    return np.array([[c, -s], [s, c]])
 
 
 # --------------------------------------------------------------------------- inputs
@@ -248,7 +233,7 @@ class AnchoredDots:
         if rotation is not None and np.any(rotation != 0):
             g = self.mount_columns(False, True).reshape(len(self.key), 3, 2)
             off = off + np.einsum("dqk,q->dk", g, np.asarray(rotation, dtype=float))
-        return place_dots(poses, self.key, off)
+        return compose_points(poses[self.key], off)
 
     def select(self, mask: npt.NDArray[np.bool_]) -> AnchoredDots:
         return AnchoredDots(
@@ -256,18 +241,6 @@ class AnchoredDots:
             self.stamps_ns[mask], self.lateral_dir[mask],
             None if self.drop is None else self.drop[mask],
         )  # fmt: skip
-
-
-def place_dots(poses: FloatArray, key: IntArray, offset: FloatArray) -> FloatArray:
-    p = poses[key]
-    c, s = np.cos(p[:, 2]), np.sin(p[:, 2])
-    return np.stack(
-        [
-            p[:, 0] + c * offset[:, 0] - s * offset[:, 1],
-            p[:, 1] + s * offset[:, 0] + c * offset[:, 1],
-        ],
-        axis=1,
-    )
 
 
 def anchor_dots(
@@ -312,13 +285,12 @@ def anchor_dots(
     at = interpolate_poses(tt, tp, ts)
     kp = interpolate_poses(tt, tp, ks)[key]
     dth = at[:, 2] - kp[:, 2]
+    # the ray's pose in its keyframe's frame (θ not wrapped: only its sine and cosine are used)
+    rel = np.column_stack([to_local(kp, at[:, :2]), dth])
     c, s = np.cos(dth), np.sin(dth)
-    ck, sk = np.cos(kp[:, 2]), np.sin(kp[:, 2])
-    dx, dy = at[:, 0] - kp[:, 0], at[:, 1] - kp[:, 1]
-    rel = np.stack([ck * dx + sk * dy, -sk * dx + ck * dy], axis=1)
 
     def to_key(q: FloatArray) -> FloatArray:
-        return rel + np.stack([c * q[:, 0] - s * q[:, 1], s * q[:, 0] + c * q[:, 1]], axis=1)
+        return compose_points(rel, q)
 
     return AnchoredDots(
         key=key,
@@ -380,7 +352,7 @@ def odometry_edges(
     for a in range(len(ks) - 1):
         inside = (ot > ks[a]) & (ot < ks[a + 1])
         pts = np.vstack([at_keys[a : a + 1], op[inside], at_keys[a + 1 : a + 2]])
-        dth = wrap(np.diff(pts[:, 2]))
+        dth = wrap_angle(np.diff(pts[:, 2]))
         dth = np.atleast_1d(dth)
         mid = pts[:-1, 2] + 0.5 * dth
         dxy = np.diff(pts[:, :2], axis=0)
@@ -455,7 +427,7 @@ def gyro_data(
     to = (ot - t0) * 1e-9
     dto = np.maximum(np.diff(to), 1e-6)
     v_o = np.linalg.norm(np.diff(op[:, :2], axis=0), axis=1) / dto
-    w_o = np.abs(wrap(np.diff(op[:, 2]))) / dto
+    w_o = np.abs(wrap_angle(np.diff(op[:, 2]))) / dto
     idx = np.clip(np.searchsorted(to, ti, side="right") - 1, 0, len(v_o) - 1)
     still = (v_o[idx] < still_speed) & (w_o[idx] < still_rate)
     still &= (ti >= to[0]) & (ti <= to[-1])
@@ -605,7 +577,7 @@ class RectangleModel(WindowModel):
         alpha = w.theta() + _RECT_NORMAL_ANGLE
         n = np.stack([np.cos(alpha), np.sin(alpha)], axis=1)
         d = n @ ctr + 0.5 * s[_RECT_SIDE_INDEX]
-        return wrap(alpha), d
+        return wrap_angle(alpha), d
 
     def dot_keys(self, j: int) -> list[int]:
         return [KEY_W, KEY_S]
@@ -639,7 +611,7 @@ class RectangleModel(WindowModel):
     def corner_covariances(self, values: gtsam.Values, marginals: gtsam.Marginals) -> FloatArray:
         w = values.atPose2(KEY_W)
         s = values.atVector(KEY_S)
-        R = _rot(w.theta())
+        R = rot(w.theta())
         keys = gtsam.KeyVector([KEY_W, KEY_S])
         P = marginals.jointMarginalCovariance(keys).fullMatrix()
         out = np.empty((4, 2, 2))
@@ -673,7 +645,7 @@ class PolygonModel(WindowModel):
 
     def lines(self, values: gtsam.Values) -> tuple[FloatArray, FloatArray]:
         v = np.array([values.atVector(L(j)) for j in range(self.n_edges)])
-        return wrap(v[:, 0]), v[:, 1]
+        return wrap_angle(v[:, 0]), v[:, 1]
 
     def dot_keys(self, j: int) -> list[int]:
         return [L(j)]
@@ -822,14 +794,14 @@ def _odometry_residual(
     dx, dy = pb.x() - pa.x(), pb.y() - pa.y()
     h0, h1 = ca * dx + sa * dy, -sa * dx + ca * dy
     p, th_pred, Jc = edge.predict(calib)
-    dth = _wrap1(thb - tha)
+    dth = wrap(thb - tha)
     n = 4 if gyro else 3
     e = np.empty(n)
     e[0], e[1] = h0 - p[0], h1 - p[1]
-    e[2] = _wrap1(dth - th_pred)
+    e[2] = wrap(dth - th_pred)
     if gyro:
         g_scale = v.atVector(KEY_G)[0]
-        e[3] = _wrap1(dth - g_scale * gyro[0] + v.atVector(B(gyro[2]))[0] * gyro[1])
+        e[3] = wrap(dth - g_scale * gyro[0] + v.atVector(B(gyro[2]))[0] * gyro[1])
     if not want:
         return e, []
     cd, sd = math.cos(thb - tha), math.sin(thb - tha)
@@ -1277,7 +1249,7 @@ def solve_window_graph(
             full = poses_all.copy()
             full[:n] = poses_of(values, n)
             xy = dots.world(full, mount_lateral_of(values), mount_rotation_of(values))
-            orig = place_dots(full, dots.key, dots.origin)
+            orig = compose_points(full[dots.key], dots.origin)
             frac = rnd / max(n_rounds - 1, 1)
             g_lo = min(wc.gate_m, wc.initial_gate_m)
             gate = wc.initial_gate_m * (g_lo / max(wc.initial_gate_m, 1e-9)) ** frac
@@ -1307,7 +1279,7 @@ def solve_window_graph(
     t_solve = time.perf_counter() - t_start
     poses = poses_of(values, N)
     xy = dots.world(poses, mount_lateral_of(values), mount_rotation_of(values))
-    orig = place_dots(poses, dots.key, dots.origin)
+    orig = compose_points(poses[dots.key], dots.origin)
     _, r_final = associate(xy, orig, model.corners(values), np.inf)
     r_final = np.where(edge_of >= 0, signed_to_edges(model, values, xy, edge_of), np.nan)
     ok = edge_of >= 0
@@ -1409,7 +1381,7 @@ def initial_window(problem: WindowProblem, config: Config, poses: FloatArray | N
     # while far returns include clutter beyond the window (room walls) that a
     # closed-outline fit may lock onto. The graph itself uses every dot.
     near = dots.range_m <= config.window.far_side_m
-    turn = np.abs(np.cumsum(wrap(np.diff(poses0[:, 2]))))
+    turn = np.abs(np.cumsum(wrap_angle(np.diff(poses0[:, 2]))))
     lap = np.flatnonzero(turn >= 2 * np.pi)
     # a little past the first lap so that the start edge is seen at both ends
     n_lap = min(len(poses0), int(lap[0]) + 2) if len(lap) else len(poses0)
@@ -1822,7 +1794,7 @@ def _shape(
         sides, sides_std = s[order], np.sqrt(s_std[order] ** 2 + systematic_var)
         # heading of the longer side, in (−π/2, π/2]
         heading = w.theta() + (0.0 if order[1] == 0 else np.pi / 2)
-        heading = float(wrap(2 * heading) / 2)
+        heading = float(wrap_angle(2 * heading) / 2)
         heading_std = float(np.sqrt(marginals.marginalCovariance(KEY_W)[2, 2]))
         center = np.array([w.x(), w.y()])
     else:
@@ -1831,7 +1803,7 @@ def _shape(
         center = corners.mean(axis=0)
         j = int(np.argmax(sides))
         e = corners[(j + 1) % len(corners)] - corners[j]
-        heading = float(wrap(2 * np.arctan2(e[1], e[0])) / 2)
+        heading = float(wrap_angle(2 * np.arctan2(e[1], e[0])) / 2)
         # the longest edge's direction is its normal's α_j turned by π/2: the same σ
         heading_std = float(np.sqrt(marginals.marginalCovariance(L(j))[0, 0]))
     return WindowShape(

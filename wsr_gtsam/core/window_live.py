@@ -107,11 +107,10 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
-import numpy.typing as npt
 
 from wsr_gtsam.config import Config
+from wsr_gtsam.core.geometry import compose_points, wrap_angle
 from wsr_gtsam.core.metrics import counter_clockwise
-from wsr_gtsam.core.model import wrap_angle
 from wsr_gtsam.core.shape import WindowShape
 from wsr_gtsam.core.window_graph import (
     KEY_C,
@@ -136,7 +135,6 @@ from wsr_gtsam.core.window_graph import (
     mount_rotation_prior,
     odometry_edges,
     odometry_terms,
-    place_dots,
     poses_of,
     predict_pose,
     residual_rms,
@@ -145,11 +143,9 @@ from wsr_gtsam.core.window_graph import (
     window_prior,
 )
 from wsr_gtsam.errors import EstimationError
+from wsr_gtsam.types import FloatArray, IntArray
 
 log = logging.getLogger(__name__)
-
-FloatArray = npt.NDArray[np.float64]
-IntArray = npt.NDArray[np.int64]
 
 
 @dataclass(frozen=True)
@@ -428,7 +424,7 @@ class LiveWindowGraph:
         dots = problem.dots
         rng_sigma = np.hypot(wc.dot_sigma_m, wc.dot_sigma_per_m * dots.range_m)
         xy = dots.world(poses, mount_lateral_of(values), mount_rotation_of(values))
-        orig = place_dots(poses, dots.key, dots.origin)
+        orig = compose_points(poses[dots.key], dots.origin)
         # the old keyframes sit near the answer already: the batch's final gate;
         # the new ones were predicted, so the wider first-round gate
         edge_of, r = associate(xy, orig, model.corners(values), max(wc.initial_gate_m, wc.gate_m))
