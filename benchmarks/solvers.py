@@ -10,7 +10,7 @@
 * ``ceres``: ``pyceres`` with Python cost functions for the same J residuals;
 * ``g2o``: ``g2o-python`` with built-in ``EdgeSE2``;
 * ``window``: the ``default`` preset's frame-aware estimator (``Estimator.finish`` then
-  ``core.window_graph.solve_for_estimator``, as ``pipeline.solve_stages``), a different
+  ``core.window.batch.solve_for_estimator``, as ``pipeline.solve_stages``), a different
   estimator with a different cost, run on the records the case was built from.
 
 GTSAM and g2o measure the between error on the SE(2) tangent (first-order equal to J,
@@ -483,7 +483,7 @@ def prepare_window(case: Case) -> Callable[[], SolverRun]:
     starts from the same EKF keyframe poses. Its own window is reported as ``shape``.
     """
     from benchmarks.graphs import case_records
-    from wsr_gtsam.core.window_graph import solve_for_estimator
+    from wsr_gtsam.core.window.batch import solve_for_estimator
     from wsr_gtsam.pipeline import run_records
 
     records, mount, cfg = case_records(case)

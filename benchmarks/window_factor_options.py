@@ -35,8 +35,8 @@ import gtsam
 import numpy as np
 
 from wsr_gtsam.config import default_config
-from wsr_gtsam.core import window_graph as wg
 from wsr_gtsam.core.metrics import corner_errors
+from wsr_gtsam.core.window import batch as wg
 
 RECORDING = Path(__file__).resolve().parents[1] / "recordings" / "paper_900x1800.mcap"
 

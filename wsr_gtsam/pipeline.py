@@ -60,7 +60,7 @@ class RunResult:
     timings_s: dict[str, float] = field(default_factory=dict)
     log_summary: Any = None  # wsr_gtsam.io.log.LogSummary when read from a file
     extraction: Any = None  # wsr_gtsam.core.scan.ExtractionStats
-    window_graph: Any = None  # wsr_gtsam.core.window_graph.WindowGraphResult (default preset)
+    window_graph: Any = None  # wsr_gtsam.core.window.batch.WindowGraphResult (default preset)
     paths: Any = None  # wsr_gtsam.io.results.ResultPaths once written
     warnings: list[str] = field(default_factory=list)
 
@@ -172,7 +172,7 @@ def solve_stages(
     timings["solve"] = time.perf_counter() - t
     window_graph = None
     if config.window.enabled:
-        from wsr_gtsam.core.window_graph import solve_for_estimator
+        from wsr_gtsam.core.window.batch import solve_for_estimator
 
         t = time.perf_counter()
         window_graph = solve_for_estimator(est, tracker, estimate, config)

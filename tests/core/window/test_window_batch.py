@@ -12,9 +12,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from wsr_gtsam.config import default_config, paper_config
-from wsr_gtsam.core import window_graph as wg
 from wsr_gtsam.core.geometry import compose_points
 from wsr_gtsam.core.metrics import corner_errors
+from wsr_gtsam.core.window import batch as wg
 from wsr_gtsam.errors import EstimationError, InputError
 
 NS = 1_000_000_000

@@ -28,7 +28,7 @@ from scipy.spatial import cKDTree
 
 from wsr_gtsam.config import Config
 from wsr_gtsam.core.geometry import compose_points, relative_pose, to_local, wrap_angle
-from wsr_gtsam.core.window_graph import LoopMeasurement, WindowProblem
+from wsr_gtsam.core.window.batch import LoopMeasurement, WindowProblem
 from wsr_gtsam.errors import EstimationError
 from wsr_gtsam.types import FloatArray
 

@@ -7,11 +7,11 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from tests.core.test_window_graph import problem_of, synth
+from tests.core.window.test_window_batch import problem_of, synth
 from wsr_gtsam.config import default_config
-from wsr_gtsam.core import frame_loops as fl
-from wsr_gtsam.core import window_graph as wg
 from wsr_gtsam.core.geometry import relative_pose
+from wsr_gtsam.core.window import batch as wg
+from wsr_gtsam.core.window import loops as fl
 from wsr_gtsam.errors import EstimationError
 
 

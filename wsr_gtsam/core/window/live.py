@@ -1,6 +1,6 @@
 """The window graph kept current while driving: warm-started joint refreshes (issue 5, speed).
 
-``core.window_graph.solve_window_graph`` solves a whole log from scratch (growing
+``core.window.batch.solve_window_graph`` solves a whole log from scratch (growing
 stages, three association rounds, marginals): 0.4–2.2 s on the bundled
 recordings, growing with the drive. While driving, :class:`LiveWindowGraph`
 keeps the previous solution (keyframes, window, calibration, gyro bias and
@@ -112,7 +112,7 @@ from wsr_gtsam.config import Config
 from wsr_gtsam.core.geometry import compose_points, wrap_angle
 from wsr_gtsam.core.metrics import counter_clockwise
 from wsr_gtsam.core.shape import WindowShape
-from wsr_gtsam.core.window_graph import (
+from wsr_gtsam.core.window.batch import (
     KEY_C,
     KEY_G,
     KEY_M,

@@ -1922,7 +1922,7 @@ def solve_for_estimator(
     )  # fmt: skip
     loops: list[LoopMeasurement] = []
     if config.loops.verify_with_frame:
-        from wsr_gtsam.core.frame_loops import measure_loops
+        from wsr_gtsam.core.window.loops import measure_loops
 
         loops = measure_loops(problem, estimate.loops, config)
         if config.window.loop_factors:

@@ -1,4 +1,4 @@
-"""Live window-graph refreshes (``core.window_live``): the sliding window against the full one."""
+"""Live window-graph refreshes (``core.window.live``): the sliding window against the full one."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from wsr_gtsam.config import preset
-from wsr_gtsam.core.window_graph import LoopMeasurement, WindowProblem, problem_from_estimator
-from wsr_gtsam.core.window_live import LiveWindowEstimate, LiveWindowGraph
+from wsr_gtsam.core.window.batch import LoopMeasurement, WindowProblem, problem_from_estimator
+from wsr_gtsam.core.window.live import LiveWindowEstimate, LiveWindowGraph
 from wsr_gtsam.errors import EstimationError
 from wsr_gtsam.io.log import LogReader
 from wsr_gtsam.pipeline import mount_from, run_records
