@@ -15,7 +15,7 @@ from wsr_gtsam.errors import EstimationError
 from wsr_gtsam.io.log import LogReader
 from wsr_gtsam.pipeline import mount_from, run_records
 
-RECORDING = Path(__file__).resolve().parents[2] / "recordings" / "paper_900x1800.mcap"
+RECORDING = Path(__file__).resolve().parents[3] / "recordings" / "paper_900x1800.mcap"
 W = 60  # small, so the 3-lap recording (≈ 400 keyframes) slides several times
 
 
