@@ -47,8 +47,7 @@ import numpy as np
 
 from benchmarks.provenance import code_version
 from wsr_gtsam.config import preset
-from wsr_gtsam.core.window.batch import problem_from_estimator
-from wsr_gtsam.core.window.live import LiveWindowEstimate, LiveWindowGraph
+from wsr_gtsam.core.window import LiveWindowEstimate, LiveWindowGraph, problem_from_estimator
 from wsr_gtsam.errors import EstimationError
 from wsr_gtsam.io.log import LogReader
 from wsr_gtsam.live import LiveOptions, LiveResult, LiveRunner, ReplaySource

@@ -483,7 +483,7 @@ def prepare_window(case: Case) -> Callable[[], SolverRun]:
     starts from the same EKF keyframe poses. Its own window is reported as ``shape``.
     """
     from benchmarks.graphs import case_records
-    from wsr_gtsam.core.window.batch import solve_for_estimator
+    from wsr_gtsam.core.window import solve_for_estimator
     from wsr_gtsam.pipeline import run_records
 
     records, mount, cfg = case_records(case)

@@ -35,8 +35,10 @@ import gtsam
 import numpy as np
 
 from wsr_gtsam.config import default_config
+from wsr_gtsam.core import window as wg
 from wsr_gtsam.core.metrics import corner_errors
-from wsr_gtsam.core.window import batch as wg
+from wsr_gtsam.core.window import factors as wf
+from wsr_gtsam.core.window import model as wm
 
 RECORDING = Path(__file__).resolve().parents[1] / "recordings" / "paper_900x1800.mcap"
 
@@ -100,14 +102,14 @@ def time_solve(
 def time_linearize(n: int = 2000) -> tuple[float, float]:
     """µs per linearisation: a quadratic-summary CustomFactor vs a BetweenFactorPose2."""
     v = gtsam.Values()
-    v.insert(wg.X(0), gtsam.Pose2(0.1, 0.2, 0.3))
-    v.insert(wg.X(1), gtsam.Pose2(0.15, 0.2, 0.3))
-    v.insert(wg.KEY_W, gtsam.Pose2(0.0, 0.5, 0.01))
-    v.insert(wg.KEY_S, np.array([0.9, 1.8]))
-    rows = wg._summary_rows(np.random.default_rng(0).normal(size=(20, 2)), np.ones(20), "quadratic")
-    cf = wg._dot_summary_factor(wg.RectangleModel(), wg.X(0), 1, rows)
+    v.insert(wm.X(0), gtsam.Pose2(0.1, 0.2, 0.3))
+    v.insert(wm.X(1), gtsam.Pose2(0.15, 0.2, 0.3))
+    v.insert(wm.KEY_W, gtsam.Pose2(0.0, 0.5, 0.01))
+    v.insert(wm.KEY_S, np.array([0.9, 1.8]))
+    rows = wf.summary_rows(np.random.default_rng(0).normal(size=(20, 2)), np.ones(20), "quadratic")
+    cf = wf.dot_summary_factor(wm.RectangleModel(), wm.X(0), 1, rows)
     bf = gtsam.BetweenFactorPose2(
-        wg.X(0), wg.X(1), gtsam.Pose2(0.05, 0, 0), gtsam.noiseModel.Isotropic.Sigma(3, 0.01)
+        wm.X(0), wm.X(1), gtsam.Pose2(0.05, 0, 0), gtsam.noiseModel.Isotropic.Sigma(3, 0.01)
     )
     out = []
     for f in (cf, bf):

@@ -476,8 +476,7 @@ def test_frame_aware_refreshes_while_driving_use_the_joint_estimator(tmp_path: P
 
 def test_window_refresh_thread_gives_the_in_loop_answer() -> None:
     """Seed, then a warm refresh on a grown prefix, on the worker thread and inline: the same."""
-    from wsr_gtsam.core.window.batch import problem_from_estimator, solve_window_graph
-    from wsr_gtsam.core.window.live import LiveWindowGraph
+    from wsr_gtsam.core.window import LiveWindowGraph, problem_from_estimator, solve_window_graph
     from wsr_gtsam.io.log import LogReader
     from wsr_gtsam.live import _WindowWorker
     from wsr_gtsam.pipeline import mount_from

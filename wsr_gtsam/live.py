@@ -63,7 +63,7 @@ from wsr_gtsam.core.graph import pose_values, to_gtsam
 from wsr_gtsam.core.metrics import WindowShapeLike
 from wsr_gtsam.core.shape import WindowShape, fit_window, refine_window
 from wsr_gtsam.core.solvers import IncrementalSolver, solve_lm
-from wsr_gtsam.core.window.live import LiveWindowEstimate, LiveWindowGraph
+from wsr_gtsam.core.window import LiveWindowEstimate, LiveWindowGraph
 from wsr_gtsam.errors import ConfigError, EstimationError, InputError, WsrError
 from wsr_gtsam.records import (
     Command,
@@ -1149,7 +1149,7 @@ class LiveRunner:
 
     def _window_problem(self) -> Any:
         """The window graph's problem over everything received so far (copies: the worker's)."""
-        from wsr_gtsam.core.window.batch import problem_from_estimator
+        from wsr_gtsam.core.window import problem_from_estimator
 
         est = self.estimator
         if len(est.keyframes) < 2:

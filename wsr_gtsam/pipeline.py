@@ -172,7 +172,7 @@ def solve_stages(
     timings["solve"] = time.perf_counter() - t
     window_graph = None
     if config.window.enabled:
-        from wsr_gtsam.core.window.batch import solve_for_estimator
+        from wsr_gtsam.core.window import solve_for_estimator
 
         t = time.perf_counter()
         window_graph = solve_for_estimator(est, tracker, estimate, config)

@@ -9,8 +9,13 @@ import numpy as np
 import pytest
 
 from wsr_gtsam.config import preset
-from wsr_gtsam.core.window.batch import LoopMeasurement, WindowProblem, problem_from_estimator
-from wsr_gtsam.core.window.live import LiveWindowEstimate, LiveWindowGraph
+from wsr_gtsam.core.window import (
+    LiveWindowEstimate,
+    LiveWindowGraph,
+    LoopMeasurement,
+    WindowProblem,
+    problem_from_estimator,
+)
 from wsr_gtsam.errors import EstimationError
 from wsr_gtsam.io.log import LogReader
 from wsr_gtsam.pipeline import mount_from, run_records

@@ -7,10 +7,11 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from tests.core.window.test_window_batch import problem_of, synth
+from tests.core.window.window_synth import problem_of, synth
 from wsr_gtsam.config import default_config
-from wsr_gtsam.core.geometry import relative_pose
-from wsr_gtsam.core.window import batch as wg
+from wsr_gtsam.core.dots import interpolate_poses
+from wsr_gtsam.core.geometry import relative_pose, wrap_angle
+from wsr_gtsam.core.window import WindowProblem, solve_window_graph
 from wsr_gtsam.core.window import loops as fl
 from wsr_gtsam.errors import EstimationError
 
@@ -68,9 +69,9 @@ def test_align_refuses_disjoint_clouds() -> None:
 
 
 @pytest.fixture(scope="module")
-def three_laps() -> tuple[wg.WindowProblem, np.ndarray, object]:
+def three_laps() -> tuple[WindowProblem, np.ndarray, object]:
     s = synth(laps=3, seed=2)
-    ref = wg.interpolate_poses(s.true_stamps, s.true_poses, s.key_stamps)
+    ref = interpolate_poses(s.true_stamps, s.true_poses, s.key_stamps)
     return problem_of(s), ref, s
 
 
@@ -92,7 +93,7 @@ def test_measured_loops_match_the_truth_and_beat_the_ekf(three_laps: tuple) -> N
         err = np.hypot(*(np.array(m.relative[:2]) - true_rel[:2]))
         assert err < 0.005
         assert err < 0.2 * np.hypot(*(ekf_rel[:2] - true_rel[:2]))
-        assert abs(wg.wrap_angle(m.relative[2] - true_rel[2])) < 0.02
+        assert abs(wrap_angle(m.relative[2] - true_rel[2])) < 0.02
 
 
 def test_a_wrong_candidate_is_rejected(three_laps: tuple) -> None:
@@ -109,7 +110,7 @@ def test_loops_feed_the_window_graph(three_laps: tuple) -> None:
     from wsr_gtsam.core.metrics import corner_errors
 
     loops = fl.measure_loops(p, [], default_config())
-    res = wg.solve_window_graph(
+    res = solve_window_graph(
         dataclasses.replace(p, loops=tuple(loops)), default_config(),
         initial_kind="rectangle", initial_corners=s.corners + 0.01,
     )  # fmt: skip

@@ -1,101 +1,38 @@
-"""The window graph kept current while driving: warm-started joint refreshes (issue 5, speed).
+"""The window graph kept current while driving: warm-started joint refreshes.
 
-``core.window.batch.solve_window_graph`` solves a whole log from scratch (growing
-stages, three association rounds, marginals): 0.4–2.2 s on the bundled
-recordings, growing with the drive. While driving, :class:`LiveWindowGraph`
-keeps the previous solution (keyframes, window, calibration, gyro bias and
-scale) and, per refresh, only
+``batch.solve_window_graph`` solves a whole log from scratch (growing stages,
+association rounds, marginals). While driving, :class:`LiveWindowGraph` keeps
+the previous solution (keyframes, window, calibration, gyro bias and scale)
+and, per refresh, only
 
-1. extends it: the new keyframes are predicted from the last solved one by the
-   calibrated odometry and the gyro (``predict_pose``, as a batch stage does),
-   new bias segments start at the previous one's value;
+1. extends it: new keyframes are predicted from the last solved one by the
+   calibrated odometry and the gyro, new bias segments start at the previous
+   one's value (``assemble.extend_keyframes`` / ``extend_bias_segments``, as a
+   batch stage does);
 2. re-associates every dot with the current window in one pass (old dots at the
    final gate ``window.gate_m``, dots of new keyframes at ``initial_gate_m``)
    and sets the Cauchy IRLS weights;
-3. runs Levenberg–Marquardt on the same factors as the batch (grouped keyframe
-   factors, priors, bias walk) for at most ``max_iterations`` iterations.
+3. runs Levenberg–Marquardt on the batch's factors (``assemble.build_graph``)
+   for at most ``max_iterations`` iterations.
 
-No marginals (the live display does not need σ) and no stage loop. The first
-refresh — and any after a failure — is a full batch solve of the prefix
-("seed"), which is cheap while the drive is short. The end-of-run batch solve
-in the pipeline is unchanged, so a live run's final result still equals
-``wsr optimize``.
+No marginals (the live display needs no σ) and no stages. The first refresh,
+and any after a failure, is a batch solve of the prefix ("seed").
 
-Sliding window (``window_keyframes``, 150 by default; 0: all keyframes, the
-behaviour before). A refresh optimises only the keyframes from ``first_active``
-on; the part before it is one ``LinearContainerFactor``: when more than
+Sliding window (``window_keyframes``; 0: all keyframes). Once more than
 ``window_keyframes + slide_keyframes`` keyframes are active, every factor on
-keyframes < N − ``window_keyframes``, rounded up to a multiple of
-``window.factor_block_keyframes`` so that no block factor straddles the cut
-(their grouped dot + odometry factors, the
-X₀ prior, the previous summary) and on the bias segments only they use is
-linearised at the refresh's solution and those variables are eliminated
-(``eliminatePartialSequential``: the Schur complement). What remains is the
-exact Gaussian marginal of the linearised old part on the separator — the
-first active keyframe, the window, calibration, mount, gyro scale and the
-boundary bias — as one ``HessianFactor``.
-
-Why a marginal and not the old poses held fixed: held poses would condition
-the window and calibration on a path that cannot move, which is overconfident
-(the old laps' dots would pin the window where the old path put it, and the
-gauge — the X₀ prior — would act through them at full strength); the marginal
-keeps their coupling as it was, exactly, at the linearisation point, so the
-sliding refresh lands where the full one does (≈ 0.1 mm, corners). Its error
-is the linearisation point going stale: it is checked after every refresh, and
-if the window corners moved more than ``relinearize_m`` (5 mm) or the
-calibration more than ``relinearize_calibration`` (2e-3) from it, the next
-refresh optimises everything (as without the window) and re-summarises; a
-Pose2 window rotating by 5 mrad at 1 m changes a dot residual's second-order
-term by ~1e-5 m, far below the dots' σ, so the thresholds are loose on purpose.
-Old keyframes keep the pose of their last refresh (the display's path), old
-dots their association and IRLS weight of the slide (a summarised dot is never
-re-associated). A factor on a summarised variable that arrives late — a loop
-whose start is summarised — becomes a prior on its active end through the held
-start pose (its uncertainty ignored); one on summarised variables only is left
-out and counted (``n_dropped``). Per refresh a bounded number of variables is
-optimised (``LiveWindowEstimate.n_variables``): at most ``window_keyframes +
-slide_keyframes`` + the refresh's new keyframes, plus ≈ 10 global variables.
-Left O(N) but cheap (numpy, not per-factor Python): the problem snapshot,
-placing and associating all dots, the gyro integration, ``fixed_factors``.
-
-Measured (``benchmarks/live_window_refresh.py``, ``benchmarks/results/``;
-shared 2-core machine, ratios of one run; with the mount rotation, 16
-keyframes per block factor and the append-only snapshot arrays):
-
-* A simulated 10-lap drive (573 s, 1331 keyframes), refreshed every 1 s of
-  data on data time by both: the sliding refresh optimises ≤ 219 variables
-  throughout (the full one up to 1395); latency (snapshot + refresh) median
-  52 ms at 2–3 min → 108 ms at 9–10 min, max 208 ms; the full one 90 → 379
-  ms, max 511 ms. The snapshot (``problem_from_estimator``) grows 1 → 24 ms
-  (anchoring every dot); the rest of the growth is this module's O(N) numpy
-  (placing and associating all dots, the gyro integration). Corners within
-  0.15 mm of the full refresh throughout, 0 re-summaries. Before the block
-  factors and the snapshot arrays (same benchmark, an earlier run): sliding
-  204 → 292 ms median, max 593 ms; full 391 → 1709 ms, over 1 s in 238 of
-  574 refreshes.
-* The bundled recording at ``--rate 1.0`` on the thread: 1.86 refreshes per s
-  of data, sliding and full alike (the 0.5 s request period caps both),
-  latency median / p99 49 / 97 ms sliding, 59 / 134 ms full; last refresh
-  0.11 mm (corner RMS) from the end-of-run batch window.
-
-Before the sliding window (the full warm refresh, ``window_keyframes=0``; the
-bundled 3-lap recording, 179 s, 402 keyframes; load ≈ 6):
-
-* At ``--rate 1.0`` with the refresh thread: 319 refreshes over 179 s of data
-  (1.78 per s); no window before 12 s (the initial fit needs enough of the
-  frame), after that never more than 0.97 s of data between two refreshes.
-  Latency (request → result) median 331 ms, p99 760 ms; keyframe updates p99
-  0.6 ms (the data never waits for a refresh).
-* Warm LM stopped after 2 iterations (relative tolerance 1e-5) at every
-  prefix length sampled; the cost grows linearly with the keyframes (~22 ms
-  at 42, 130 ms at 228, 480 ms at 364, loaded machine): GTSAM's Python
-  call-out per CustomFactor dominates, as in the batch.
-* At ``--rate max`` the data outruns the thread (one refresh in a 3 s replay):
-  the frame-aware refresh rate is a real-time figure.
-* Runs on a background thread in ``live.py``; the CustomFactor callbacks hold
-  the GIL, GTSAM's sparse algebra between them does not.
-
-Pure math: no files, no ROS messages, no Rerun.
+the oldest ones (cut on a multiple of ``window.factor_block_keyframes``, so no
+block factor straddles it) is linearised at the refresh's solution and those
+variables are eliminated (Schur complement): the exact Gaussian marginal of
+the old part on the separator (first active keyframe, window, calibration,
+mount, gyro scale, boundary bias), kept as one ``LinearContainerFactor``. A
+marginal rather than old poses held fixed, because held poses would make the
+window and calibration overconfident. When the window corners move more than
+``relinearize_m`` or the calibration more than ``relinearize_calibration``
+from that linearisation point, the next refresh optimises everything and
+re-summarises. A late factor on a summarised variable (a loop whose start is
+summarised) becomes a prior on its active end through the held start pose;
+one on summarised variables only is left out and counted (``n_dropped``).
+Timings: ``benchmarks/results/live_window_refresh.md``.
 """
 
 from __future__ import annotations
@@ -109,43 +46,61 @@ import gtsam
 import numpy as np
 
 from wsr_gtsam.config import Config
-from wsr_gtsam.core.geometry import compose_points, wrap_angle
+from wsr_gtsam.core.geometry import compose_points
 from wsr_gtsam.core.metrics import counter_clockwise
 from wsr_gtsam.core.shape import WindowShape
-from wsr_gtsam.core.window.batch import (
+from wsr_gtsam.core.window.assemble import (
+    associate,
+    build_graph,
+    dot_sigmas,
+    extend_bias_segments,
+    extend_keyframes,
+    fixed_factors,
+    grouped_factors,
+    gyro_of,
+    insert_globals,
+    irls_weights,
+    lm_params,
+    longest_edge_heading,
+    odometry_terms,
+    residual_rms,
+    signed_to_edges,
+    window_prior,
+)
+from wsr_gtsam.core.window.batch import solve_window_graph
+from wsr_gtsam.core.window.model import (
     KEY_C,
     KEY_G,
-    KEY_M,
-    KEY_R,
     KEY_S,
     B,
-    GyroData,
-    OdometryEdge,
     RectangleModel,
     WindowModel,
-    WindowProblem,
     X,
-    add_window_factors,
-    associate,
-    fixed_factors,
-    gyro_data,
     make_window_model,
     mount_lateral_of,
     mount_rotation_of,
-    mount_rotation_prior,
-    odometry_edges,
-    odometry_terms,
     poses_of,
-    predict_pose,
-    residual_rms,
-    signed_to_edges,
-    solve_window_graph,
-    window_prior,
 )
+from wsr_gtsam.core.window.problem import GyroData, OdometryEdge, WindowProblem, odometry_edges
 from wsr_gtsam.errors import EstimationError
 from wsr_gtsam.types import FloatArray, IntArray
 
 log = logging.getLogger(__name__)
+
+Signature = tuple[str, tuple[int, ...]]
+"""A fixed factor's identity across refreshes: its type name and keys."""
+
+
+@dataclass
+class _Warm:
+    """What ``LiveWindowGraph.graph_for`` built a warm refresh's graph from."""
+
+    values: gtsam.Values  # the previous solution extended by the new keyframes
+    fixed: list[tuple[gtsam.NonlinearFactor, Signature]]
+    gyro: GyroData | None
+    edge_of: IntArray  # (D,) edge of each dot, −1: none
+    weights: FloatArray  # (D,) IRLS weights (all keyframes)
+    n_old: int  # keyframes of the previous solution
 
 
 @dataclass(frozen=True)
@@ -232,7 +187,7 @@ class LiveWindowGraph:
         self._k0 = 0  # keyframes < k0 are summarised
         self._nb0 = 0  # gyro bias segments < nb0 are summarised
         self._summary: list[gtsam.NonlinearFactor] = []
-        self._absorbed: set[tuple[str, tuple[int, ...]]] = set()
+        self._absorbed: set[Signature] = set()
         self._lin_corners: FloatArray | None = None
         self._lin_calibration: FloatArray | None = None
         self._relinearize = False
@@ -282,15 +237,10 @@ class LiveWindowGraph:
         values = gtsam.Values()
         model.insert(values, counter_clockwise(np.asarray(res.shape.corners, dtype=float)))
         self._prior = window_prior(model, values)
-        values.insert(KEY_C, np.asarray(res.calibration, dtype=float))
-        if self.config.window.calibrate_mount:
-            values.insert(KEY_M, np.array([res.mount_lateral_m]))
-        if self.config.window.calibrate_mount_rotation:
-            values.insert(KEY_R, np.asarray(res.mount_rotation_rad, dtype=float))
-        if len(res.gyro_bias):
-            values.insert(KEY_G, np.array([res.gyro_scale]))
-            for i, b in enumerate(res.gyro_bias):
-                values.insert(B(i), np.array([float(b)]))
+        insert_globals(
+            values, self.config, res.calibration, res.mount_lateral_m, res.mount_rotation_rad,
+            res.gyro_scale, [float(b) for b in res.gyro_bias],
+        )  # fmt: skip
         for k, p in enumerate(res.poses):
             values.insert(X(k), gtsam.Pose2(*p))
         self._values, self._model = values, model
@@ -344,7 +294,7 @@ class LiveWindowGraph:
         n: int,
         grouped: bool,
         values: gtsam.Values,
-    ) -> list[tuple[gtsam.NonlinearFactor, tuple[str, tuple[int, ...]]]]:
+    ) -> list[tuple[gtsam.NonlinearFactor, Signature]]:
         """``fixed_factors`` without the ones already in the summary, each with its signature.
 
         A factor on a summarised variable that is not in the summary arrived
@@ -357,11 +307,11 @@ class LiveWindowGraph:
         if loops:
             problem = dataclasses.replace(problem, loops=())
         fixed = fixed_factors(problem, self.config, edges, gyro, n, grouped)
-        out: list[tuple[gtsam.NonlinearFactor, tuple[str, tuple[int, ...]]]] = []
+        out: list[tuple[gtsam.NonlinearFactor, Signature]] = []
         for i in range(fixed.size()):
             f = fixed.at(i)
             keys = _keys(f)
-            sig = (type(f).__name__, keys)
+            sig: Signature = (type(f).__name__, keys)
             if not any(self._gone(q) for q in keys):
                 out.append((f, sig))
             elif sig not in self._absorbed:
@@ -384,9 +334,51 @@ class LiveWindowGraph:
                 self.n_dropped += 1
         return out
 
+    def graph_for(self, problem: WindowProblem) -> tuple[gtsam.NonlinearFactorGraph, _Warm]:
+        """The graph the next warm refresh solves over ``problem``, and what it was built from.
+
+        Needs a previous solution (``n_keyframes > 0``); changes nothing but the
+        cached odometry edges and the late-factor count.
+        """
+        if self._values is None or self._model is None or self._prior is None:
+            raise EstimationError("live window graph: no solution to refresh yet")
+        config, wc = self.config, self.config.window
+        values, model = gtsam.Values(self._values), self._model
+        ks = np.asarray(problem.key_stamps_ns, dtype=np.int64)
+        N, n_old, k0 = len(ks), len(self._key_stamps), self._k0
+        edges = self._extend_edges(problem)
+        gyro = gyro_of(problem, config) if values.exists(KEY_G) else None
+        extend_bias_segments(values, gyro, N)
+        poses = np.empty((N, 3))
+        poses[:n_old] = poses_of(values, n_old)
+        extend_keyframes(values, poses, edges, gyro, n_old, N)
+
+        dots = problem.dots
+        sigma = dot_sigmas(dots, config)
+        xy = dots.world(poses, mount_lateral_of(values), mount_rotation_of(values))
+        orig = compose_points(poses[dots.key], dots.origin)
+        # the old keyframes sit near the answer already: the batch's final gate;
+        # the new ones were predicted, so the wider first-round gate
+        edge_of, r = associate(xy, orig, model.corners(values), max(wc.initial_gate_m, wc.gate_m))
+        old = dots.key < n_old
+        edge_of = np.where(old & ~(np.abs(np.nan_to_num(r, nan=np.inf)) <= wc.gate_m), -1, edge_of)
+        weights = irls_weights(r, edge_of >= 0, sigma, config)
+        # only the dots of active keyframes enter the graph; the others are in the summary
+        active_w = np.where(dots.key >= k0, weights, 0.0)
+        grouped = grouped_factors(config)
+        fixed = self._fixed_active(problem, edges, gyro, N, grouped, values)
+        base = gtsam.NonlinearFactorGraph()
+        for f, _ in fixed:
+            base.add(f)
+        odo_terms = odometry_terms(config, edges, gyro, N, k0) if grouped else []
+        graph = build_graph(
+            base, self._prior, config, model, dots, edge_of, active_w, sigma, odo_terms, N,
+            k0=k0, summary=self._summary,
+        )  # fmt: skip
+        return graph, _Warm(values, fixed, gyro, edge_of, weights, n_old)
+
     def _warm(self, problem: WindowProblem, t0: float) -> LiveWindowEstimate:
-        assert self._values is not None and self._model is not None and self._prior is not None
-        wc = self.config.window
+        assert self._model is not None
         resummarized = False
         if self._relinearize:
             # the summary's linearisation point is too far from the estimate:
@@ -395,80 +387,15 @@ class LiveWindowGraph:
             self._clear_summary()
             self.n_resummaries += 1
             resummarized = True
-        values, model = gtsam.Values(self._values), self._model
+        k0, model = self._k0, self._model
+        graph, w = self.graph_for(problem)
+        values = w.values
         ks = np.asarray(problem.key_stamps_ns, dtype=np.int64)
-        N, n_old, k0 = len(ks), len(self._key_stamps), self._k0
-        edges = self._extend_edges(problem)
-        gyro: GyroData | None = None
-        if values.exists(KEY_G) and problem.imu_stamps_ns is not None:
-            assert problem.imu_yaw_rate is not None
-            gyro = gyro_data(
-                problem.imu_stamps_ns,
-                problem.imu_yaw_rate,
-                ks,
-                problem.odom_stamps_ns,
-                problem.odom_poses,
-                segment_s=wc.bias_segment_s,
-                command_stamps_ns=problem.command_stamps_ns,
-                command_vw=problem.command_vw,
-            )
-            for sg in range(int(gyro.segment[: max(N - 1, 1)].max()) + 1):
-                if not values.exists(B(sg)):
-                    values.insert(B(sg), values.atVector(B(sg - 1)))
-        poses = np.empty((N, 3))
-        poses[:n_old] = poses_of(values, n_old)
-        for k in range(n_old, N):
-            poses[k] = predict_pose(poses[k - 1], edges[k - 1], values, gyro, k - 1)
-            values.insert(X(k), gtsam.Pose2(*poses[k]))
-
-        dots = problem.dots
-        rng_sigma = np.hypot(wc.dot_sigma_m, wc.dot_sigma_per_m * dots.range_m)
-        xy = dots.world(poses, mount_lateral_of(values), mount_rotation_of(values))
-        orig = compose_points(poses[dots.key], dots.origin)
-        # the old keyframes sit near the answer already: the batch's final gate;
-        # the new ones were predicted, so the wider first-round gate
-        edge_of, r = associate(xy, orig, model.corners(values), max(wc.initial_gate_m, wc.gate_m))
-        old = dots.key < n_old
-        edge_of = np.where(old & ~(np.abs(np.nan_to_num(r, nan=np.inf)) <= wc.gate_m), -1, edge_of)
-        ok = edge_of >= 0
-        scale = wc.loss_scale_m * rng_sigma / wc.dot_sigma_m
-        weights = np.where(ok, 1.0 / (1.0 + (np.nan_to_num(r) / scale) ** 2), 0.0)
-        # only the dots of active keyframes enter the graph; the others are in the summary
-        active_w = np.where(dots.key >= k0, weights, 0.0)
-
-        grouped = wc.summary == "quadratic" and wc.group_by_keyframe and wc.odometry_huber_k <= 0
-        graph = gtsam.NonlinearFactorGraph()
-        fixed = self._fixed_active(problem, edges, gyro, N, grouped, values)
-        for f, _ in fixed:
-            graph.add(f)
-        graph.push_back(self._prior)
-        rotation = wc.calibrate_mount_rotation
-        if rotation:
-            # as the batch adds it (``solve_window_graph``): a global prior, never summarised
-            graph.add(mount_rotation_prior(self.config))
-        for f in self._summary:
-            graph.add(f)
-        if grouped:
-            g_act = gyro
-            if gyro is not None and k0 > 0:
-                g_act = dataclasses.replace(
-                    gyro, turn=gyro.turn[k0:], dt=gyro.dt[k0:], segment=gyro.segment[k0:]
-                )
-            odo_terms = odometry_terms(self.config, edges[k0:], g_act, N - k0)
-        else:
-            odo_terms = []
-        add_window_factors(
-            graph, self.config, model, dots, edge_of, active_w, rng_sigma, odo_terms, N,
-            grouped, k0=k0,
-        )  # fmt: skip
+        N = len(ks)
         active = gtsam.Values()
         for q in graph.keyVector():
             _copy_value(active, values, int(q))
-        params = gtsam.LevenbergMarquardtParams()
-        params.setMaxIterations(self.max_iterations)
-        params.setRelativeErrorTol(1e-5)
-        params.setAbsoluteErrorTol(1e-9)
-        opt = gtsam.LevenbergMarquardtOptimizer(graph, active, params)
+        opt = gtsam.LevenbergMarquardtOptimizer(graph, active, lm_params(self.max_iterations, 1e-5))
         solved = opt.optimize()
         values.update(solved)
         poses = poses_of(values, N)
@@ -476,17 +403,54 @@ class LiveWindowGraph:
             raise EstimationError("live window graph: the warm solve diverged")
         error = float(graph.error(solved))
         n_variables = int(solved.size())
-        if self._lin_corners is not None:
-            assert self._lin_calibration is not None
-            moved = np.max(np.linalg.norm(model.corners(values) - self._lin_corners, axis=1))
-            dcal = np.max(np.abs(values.atVector(KEY_C) - self._lin_calibration))
-            self._relinearize = bool(
-                moved > self.relinearize_m or dcal > self.relinearize_calibration
-            )
-        # no slide when the next refresh re-summarises all anyway
-        # the cut falls on a block boundary, so a block factor never straddles it;
-        # rounded up, so at most ``window_keyframes`` stay active (the bound holds)
-        block = max(wc.factor_block_keyframes, 1)
+        self._check_linearisation_point(values)
+        self._maybe_slide(graph, w.fixed, values, N, w.gyro)
+        self._values = values
+        self._key_stamps = ks.copy()
+        self.n_warm += 1
+        xy = problem.dots.world(poses, mount_lateral_of(values), mount_rotation_of(values))
+        return LiveWindowEstimate(
+            stamps_ns=ks.copy(),
+            poses=poses,
+            shape=_quick_shape(model, values, xy, w.edge_of, w.weights),
+            calibration=np.asarray(values.atVector(KEY_C), dtype=float),
+            dots_xy=xy,
+            dot_edge=w.edge_of,
+            mode="warm",
+            iterations=int(opt.iterations()),
+            new_keyframes=N - w.n_old,
+            error=error,
+            solve_s=time.perf_counter() - t0,
+            n_variables=n_variables,
+            first_active=k0,
+            resummarized=resummarized,
+        )
+
+    def _check_linearisation_point(self, values: gtsam.Values) -> None:
+        """Ask for a re-summary when the window or calibration left the summary's point."""
+        if self._lin_corners is None:
+            return
+        assert self._lin_calibration is not None and self._model is not None
+        moved = np.max(np.linalg.norm(self._model.corners(values) - self._lin_corners, axis=1))
+        dcal = np.max(np.abs(values.atVector(KEY_C) - self._lin_calibration))
+        self._relinearize = bool(moved > self.relinearize_m or dcal > self.relinearize_calibration)
+
+    def _maybe_slide(
+        self,
+        graph: gtsam.NonlinearFactorGraph,
+        fixed: list[tuple[gtsam.NonlinearFactor, Signature]],
+        values: gtsam.Values,
+        N: int,
+        gyro: GyroData | None,
+    ) -> None:
+        """Summarise the oldest keyframes when more than the window plus a slide are active.
+
+        The cut falls on a block boundary, so a block factor never straddles it;
+        rounded up, so at most ``window_keyframes`` stay active. No slide when
+        the next refresh re-summarises all anyway.
+        """
+        block = max(self.config.window.factor_block_keyframes, 1)
+        k0 = self._k0
         k1 = -(-(N - self.window_keyframes) // block) * block
         if k1 >= N:  # a window shorter than a block: keep more instead
             k1 -= block
@@ -497,33 +461,13 @@ class LiveWindowGraph:
             and k1 > k0
         ):
             self._marginalize(graph, fixed, values, k1, gyro)
-        self._values = values
-        self._key_stamps = ks.copy()
-        self.n_warm += 1
-        xy = dots.world(poses, mount_lateral_of(values), mount_rotation_of(values))
-        return LiveWindowEstimate(
-            stamps_ns=ks.copy(),
-            poses=poses,
-            shape=_quick_shape(model, values, xy, edge_of, weights),
-            calibration=np.asarray(values.atVector(KEY_C), dtype=float),
-            dots_xy=xy,
-            dot_edge=edge_of,
-            mode="warm",
-            iterations=int(opt.iterations()),
-            new_keyframes=N - n_old,
-            error=error,
-            solve_s=time.perf_counter() - t0,
-            n_variables=n_variables,
-            first_active=k0,
-            resummarized=resummarized,
-        )
 
     # ------------------------------------------------------------------ summary
 
     def _marginalize(
         self,
         graph: gtsam.NonlinearFactorGraph,
-        fixed: list[tuple[gtsam.NonlinearFactor, tuple[str, tuple[int, ...]]]],
+        fixed: list[tuple[gtsam.NonlinearFactor, Signature]],
         values: gtsam.Values,
         k1: int,
         gyro: GyroData | None,
@@ -591,10 +535,7 @@ def _quick_shape(
         if isinstance(model, RectangleModel)
         else lengths
     )
-    j = int(np.argmax(lengths))
-    e = corners[(j + 1) % m] - corners[j]
-    # direction of the longest edge, in (−π/2, π/2]
-    heading = float(wrap_angle(2 * np.arctan2(e[1], e[0])) / 2)
+    _, heading = longest_edge_heading(corners)
     return WindowShape(
         kind=model.kind,  # type: ignore[arg-type]
         corners=corners,

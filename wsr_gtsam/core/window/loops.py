@@ -1,4 +1,4 @@
-"""Loops verified and measured by the window frame (issue 5, item 4).
+"""Loops verified and measured by the window frame.
 
 Algorithm 1 ends a loop where the robot comes back near its start and then
 assumes the offset ``r`` between the two poses. Here a loop candidate ``(s, e)``
@@ -21,14 +21,14 @@ from __future__ import annotations
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from wsr_gtsam.config import Config
+from wsr_gtsam.core.estimate import Loop
 from wsr_gtsam.core.geometry import compose_points, relative_pose, to_local, wrap_angle
-from wsr_gtsam.core.window.batch import LoopMeasurement, WindowProblem
+from wsr_gtsam.core.window.problem import LoopMeasurement, WindowProblem
 from wsr_gtsam.errors import EstimationError
 from wsr_gtsam.types import FloatArray
 
@@ -174,7 +174,7 @@ def measure_loop(problem: WindowProblem, s: int, e: int, config: Config) -> Loop
 
 
 def measure_loops(
-    problem: WindowProblem, loops: Sequence[Any], config: Config
+    problem: WindowProblem, loops: Sequence[Loop], config: Config
 ) -> list[LoopMeasurement]:
     """Measure the detector's loops (objects with ``s``, ``e``); find loops if it found none."""
     cands = [(int(lp.s), int(lp.e)) for lp in loops]

@@ -1,0 +1,549 @@
+"""Every rule the batch solve and the live refresh share, written once.
+
+σ of a dot, its Cauchy IRLS weight, whether odometry and dots are grouped in
+block factors, the Levenberg–Marquardt settings, the gyro data, how new bias
+segments and keyframes are started, how the global variables are seeded, the
+priors, the fixed factors, the window factors and the order in which they
+form a graph, the association of dots with edges, the residual RMS and the
+heading of the longest edge. ``batch.py`` and ``live.py`` call these; neither
+writes one of them itself.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+import numpy.typing as npt
+
+from wsr_gtsam.config import Config, as_array
+from wsr_gtsam.core.geometry import wrap_angle
+from wsr_gtsam.core.window.factors import (
+    Summary,
+    block_factor,
+    dot_summary_factor,
+    odometry_factor,
+    summary_rows,
+)
+from wsr_gtsam.core.window.model import (
+    KEY_C,
+    KEY_G,
+    KEY_M,
+    KEY_R,
+    KEY_S,
+    KEY_W,
+    B,
+    L,
+    RectangleModel,
+    WindowModel,
+    X,
+)
+from wsr_gtsam.core.window.problem import (
+    AnchoredDots,
+    GyroData,
+    OdometryEdge,
+    OdometryTerm,
+    WindowProblem,
+    gyro_data,
+)
+from wsr_gtsam.types import BoolArray, FloatArray, IntArray
+
+# --------------------------------------------------------------------------- rules
+
+
+def dot_sigmas(dots: AnchoredDots, config: Config) -> FloatArray:
+    """σ of each dot's distance to its edge (m): a floor and a part growing with the range."""
+    wc = config.window
+    return np.asarray(np.hypot(wc.dot_sigma_m, wc.dot_sigma_per_m * dots.range_m), dtype=float)
+
+
+def irls_weights(
+    residual: FloatArray, associated: BoolArray, sigma: FloatArray, config: Config
+) -> FloatArray:
+    """Cauchy IRLS weight of each dot at its signed ``residual`` (m); 0 when not associated.
+
+    The loss scale grows with the dot's σ (``loss_scale_m`` at ``dot_sigma_m``).
+    """
+    wc = config.window
+    scale = wc.loss_scale_m * sigma / wc.dot_sigma_m
+    return np.where(associated, 1.0 / (1.0 + (np.nan_to_num(residual) / scale) ** 2), 0.0)
+
+
+def grouped_factors(config: Config) -> bool:
+    """Odometry and dots in block factors, unless another dot form or a robust odometry loss."""
+    wc = config.window
+    return wc.summary == "quadratic" and wc.group_by_keyframe and wc.odometry_huber_k <= 0
+
+
+def lm_params(max_iterations: int, relative_tol: float) -> gtsam.LevenbergMarquardtParams:
+    """Levenberg–Marquardt settings (absolute error tolerance 1e-9 throughout)."""
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(max_iterations)
+    params.setRelativeErrorTol(relative_tol)
+    params.setAbsoluteErrorTol(1e-9)
+    return params
+
+
+def gyro_of(problem: WindowProblem, config: Config) -> GyroData | None:
+    """The gyro data of ``problem``'s keyframes, None without an IMU (or ``use_imu`` off)."""
+    wc = config.window
+    if not wc.use_imu or problem.imu_stamps_ns is None or problem.imu_yaw_rate is None:
+        return None
+    return gyro_data(
+        problem.imu_stamps_ns,
+        problem.imu_yaw_rate,
+        problem.key_stamps_ns,
+        problem.odom_stamps_ns,
+        problem.odom_poses,
+        segment_s=wc.bias_segment_s,
+        command_stamps_ns=problem.command_stamps_ns,
+        command_vw=problem.command_vw,
+    )
+
+
+def extend_bias_segments(values: gtsam.Values, gyro: GyroData | None, n: int) -> None:
+    """Start the bias segments of keyframes < n that have no variable yet at the previous one.
+
+    Before any prediction: a new segment's keyframes predicted with no bias at
+    all would turn far off over a segment on an uncalibrated gyro.
+    """
+    if gyro is None:
+        return
+    last_seg = int(gyro.segment[: max(n - 1, 1)].max())
+    for sg in range(last_seg + 1):
+        if not values.exists(B(sg)):
+            values.insert(B(sg), values.atVector(B(sg - 1)))
+
+
+def extend_keyframes(
+    values: gtsam.Values,
+    poses: FloatArray,
+    edges: Sequence[OdometryEdge],
+    gyro: GyroData | None,
+    k_from: int,
+    n: int,
+) -> None:
+    """Predict keyframes k_from … n−1 into ``poses`` (``predict_pose``); insert any missing < n."""
+    for k in range(k_from, n):
+        poses[k] = predict_pose(poses[k - 1], edges[k - 1], values, gyro, k - 1)
+    for k in range(n):
+        if not values.exists(X(k)):
+            values.insert(X(k), gtsam.Pose2(*poses[k]))
+
+
+def insert_globals(
+    values: gtsam.Values,
+    config: Config,
+    calibration: FloatArray,
+    mount_lateral_m: float,
+    mount_rotation_rad: FloatArray,
+    gyro_scale: float,
+    gyro_bias: Sequence[float],
+) -> None:
+    """Seed the calibration, the mount variables (when estimated) and the gyro (when any bias)."""
+    wc = config.window
+    values.insert(KEY_C, np.asarray(calibration, dtype=float))
+    if wc.calibrate_mount:
+        values.insert(KEY_M, np.array([mount_lateral_m], dtype=float))
+    if wc.calibrate_mount_rotation:
+        values.insert(KEY_R, np.asarray(mount_rotation_rad, dtype=float))
+    if len(gyro_bias):
+        values.insert(KEY_G, np.array([gyro_scale]))
+        for i, b in enumerate(gyro_bias):
+            values.insert(B(i), np.array([float(b)]))
+
+
+def longest_edge_heading(corners: FloatArray) -> tuple[int, float]:
+    """The longest edge of a closed outline and its direction, in (−π/2, π/2] (rad)."""
+    m = len(corners)
+    lengths = np.linalg.norm(np.roll(corners, -1, axis=0) - corners, axis=1)
+    j = int(np.argmax(lengths))
+    e = corners[(j + 1) % m] - corners[j]
+    return j, float(wrap_angle(2 * np.arctan2(e[1], e[0])) / 2)
+
+
+def build_graph(
+    base: gtsam.NonlinearFactorGraph,
+    window_prior_graph: gtsam.NonlinearFactorGraph,
+    config: Config,
+    model: WindowModel,
+    dots: AnchoredDots,
+    edge_of: IntArray,
+    weights: FloatArray,
+    sigma: FloatArray,
+    odometry: Sequence[OdometryTerm],
+    n: int,
+    *,
+    k0: int = 0,
+    summary: Sequence[gtsam.NonlinearFactor] = (),
+) -> gtsam.NonlinearFactorGraph:
+    """One solve's graph, in this order: ``base`` (``fixed_factors``), the window prior, the
+    mount-rotation prior, the live ``summary`` of the old part, the window factors of k0 ≤ k < n."""
+    graph = gtsam.NonlinearFactorGraph(base)
+    graph.push_back(window_prior_graph)
+    if config.window.calibrate_mount_rotation:
+        graph.add(mount_rotation_prior(config))
+    for f in summary:
+        graph.add(f)
+    add_window_factors(
+        graph, config, model, dots, edge_of, weights, sigma, odometry, n, grouped_factors(config),
+        k0=k0,
+    )  # fmt: skip
+    return graph
+
+
+# --------------------------------------------------------------------------- variables and priors
+
+
+def predict_pose(
+    prev: FloatArray, edge: OdometryEdge, values: gtsam.Values, gyro: GyroData | None, a: int
+) -> FloatArray:
+    """Keyframe a+1 from keyframe a by the calibrated odometry (heading from the gyro if any)."""
+    calib = values.atVector(KEY_C)
+    p, dth, _ = edge.predict(calib)
+    if gyro is not None:
+        bias = (
+            values.atVector(B(int(gyro.segment[a])))[0]
+            if values.exists(B(int(gyro.segment[a])))
+            else 0.0
+        )
+        dth = float(values.atVector(KEY_G)[0] * gyro.turn[a] - bias * gyro.dt[a])
+    nxt = gtsam.Pose2(*prev).compose(gtsam.Pose2(float(p[0]), float(p[1]), dth))
+    return np.array([nxt.x(), nxt.y(), nxt.theta()])
+
+
+def mount_rotation_prior(config: Config) -> gtsam.PriorFactorVector:
+    """Prior on the bracket's rotation error R: zero, σ ``mount_rotation_prior_sigma_rad``."""
+    sigma = config.window.mount_rotation_prior_sigma_rad
+    return gtsam.PriorFactorVector(KEY_R, np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, sigma))
+
+
+def window_prior(model: WindowModel, values: gtsam.Values) -> gtsam.NonlinearFactorGraph:
+    """Weak prior (1 m, 1 rad) on the window at its initial value: keeps unseen edges well-posed."""
+    g = gtsam.NonlinearFactorGraph()
+    if isinstance(model, RectangleModel):
+        g.add(
+            gtsam.PriorFactorPose2(
+                KEY_W, values.atPose2(KEY_W), gtsam.noiseModel.Isotropic.Sigma(3, 1.0)
+            )
+        )
+        g.add(
+            gtsam.PriorFactorVector(
+                KEY_S, values.atVector(KEY_S), gtsam.noiseModel.Isotropic.Sigma(2, 1.0)
+            )
+        )
+    else:
+        for j in range(model.n_edges):
+            g.add(
+                gtsam.PriorFactorVector(
+                    L(j), values.atVector(L(j)), gtsam.noiseModel.Isotropic.Sigma(2, 1.0)
+                )
+            )
+    return g
+
+
+def signed_to_edges(
+    model: WindowModel, values: gtsam.Values, xy: FloatArray, edge: IntArray
+) -> FloatArray:
+    """Signed distance (m, + outside) of each dot ``xy`` to the line of its ``edge``."""
+    alpha, d = model.lines(values)
+    e = np.clip(edge, 0, None)
+    return np.asarray(xy[:, 0] * np.cos(alpha[e]) + xy[:, 1] * np.sin(alpha[e]) - d[e], dtype=float)
+
+
+def residual_rms(
+    residual: FloatArray, edge_of: IntArray, inliers: npt.NDArray[np.bool_], n_edges: int
+) -> tuple[float, FloatArray]:
+    """RMS (m) of the inlier dots' residuals, overall and per edge (NaN without dots)."""
+
+    def rms(mask: npt.NDArray[np.bool_]) -> float:
+        return float(np.sqrt(np.mean(residual[mask] ** 2))) if mask.any() else float("nan")
+
+    return rms(inliers), np.array([rms(inliers & (edge_of == j)) for j in range(n_edges)])
+
+
+# --------------------------------------------------------------------------- factors
+
+
+def odometry_terms(
+    config: Config, edges: Sequence[OdometryEdge], gyro: GyroData | None, n: int, k0: int = 0
+) -> list[OdometryTerm]:
+    """Per keyframe edge k0 ≤ a < n−1: the edge, its σ (along, lateral, θ[, gyro θ]), gyro data."""
+    wc, ad = config.window, config.adjust
+    out: list[OdometryTerm] = []
+    for a in range(k0, min(n - 1, len(edges))):
+        e = edges[a]
+        s_xy = np.sqrt(wc.odometry_sigma_along_per_sqrt_m**2 * e.path + wc.odometry_floor_m**2)
+        s_th = np.sqrt(
+            ad.sigma_theta_per_sqrt_m**2 * e.path
+            + ad.sigma_theta_per_sqrt_rad**2 * e.abs_turn
+            + wc.odometry_floor_rad**2
+        )
+        # A wheeled base does not slide sideways: its lateral error over the edge
+        # comes from the heading error only (≈ σ_θ·L/√3), much smaller than the
+        # along-track error; an isotropic σ would let the heading drift freely.
+        s_lat = np.sqrt((s_th * e.path / np.sqrt(3.0)) ** 2 + wc.odometry_floor_m**2)
+        sig = [s_xy, s_lat, s_th]
+        gy = None
+        if gyro is not None:
+            sig.append(np.sqrt(wc.gyro_noise_rad_per_sqrt_s**2 * gyro.dt[a] + wc.gyro_floor_rad**2))
+            gy = (float(gyro.turn[a]), float(gyro.dt[a]), int(gyro.segment[a]))
+        out.append((e, np.array(sig), gy))
+    return out
+
+
+def fixed_factors(
+    problem: WindowProblem,
+    config: Config,
+    edges: Sequence[OdometryEdge],
+    gyro: GyroData | None,
+    n: int,
+    grouped: bool = False,
+) -> gtsam.NonlinearFactorGraph:
+    """Prior, odometry (unless ``grouped``), calibration, bias and loop factors on keyframes < n."""
+    wc, ad = config.window, config.adjust
+    g = gtsam.NonlinearFactorGraph()
+    K = as_array(ad.K)
+    g.add(
+        gtsam.PriorFactorPose2(
+            X(0), gtsam.Pose2(*problem.key_poses[0]), gtsam.noiseModel.Gaussian.Covariance(K)
+        )
+    )
+    if not grouped:
+        for a, (e, sig, gy) in enumerate(odometry_terms(config, edges, gyro, n)):
+            g.add(odometry_factor(e, a, sig, gy, wc.odometry_huber_k))
+    if wc.calibrate_mount:
+        g.add(
+            gtsam.PriorFactorVector(
+                KEY_M, np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, wc.mount_prior_sigma_m)
+            )
+        )
+    # without calibration it is held at identity: the paper's uncalibrated odometry
+    cal_sigma = np.array(wc.calibration_prior_sigma) if wc.calibrate_odometry else np.full(3, 1e-9)
+    g.add(
+        gtsam.PriorFactorVector(
+            KEY_C, np.array([1.0, 1.0, 0.0]), gtsam.noiseModel.Diagonal.Sigmas(cal_sigma)
+        )
+    )
+    n_seg = int(gyro.segment[: max(n - 1, 1)].max()) + 1 if gyro is not None else 0
+    if gyro is not None:
+        g.add(
+            gtsam.PriorFactorVector(
+                B(0), np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, wc.gyro_bias_prior_sigma)
+            )
+        )
+        walk = wc.gyro_bias_walk * np.sqrt(wc.bias_segment_s)
+        for i in range(n_seg - 1):
+            g.add(
+                gtsam.BetweenFactorVector(
+                    B(i), B(i + 1), np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, walk)
+                )
+            )
+        g.add(
+            gtsam.PriorFactorVector(
+                KEY_G, np.ones(1), gtsam.noiseModel.Isotropic.Sigma(1, wc.gyro_scale_prior_sigma)
+            )
+        )
+        for sgi, mean, sigma in gyro.stationary_bias:
+            if sgi >= n_seg:
+                continue
+            g.add(
+                gtsam.PriorFactorVector(
+                    B(sgi), np.array([mean]), gtsam.noiseModel.Isotropic.Sigma(1, sigma)
+                )
+            )
+    for lp in problem.loops:
+        if lp.e >= n or lp.s >= n:
+            continue
+        g.add(
+            gtsam.BetweenFactorPose2(
+                X(lp.s), X(lp.e), gtsam.Pose2(*lp.relative),
+                gtsam.noiseModel.Gaussian.Covariance(np.asarray(lp.covariance, dtype=float)),
+            )
+        )  # fmt: skip
+    return g
+
+
+def add_dot_factors(
+    graph: gtsam.NonlinearFactorGraph,
+    model: WindowModel,
+    dots: AnchoredDots,
+    edge_of: IntArray,
+    info: FloatArray,
+    summary: Summary,
+    sigma: FloatArray,
+    k_white: float,
+    mount: bool = False,
+    rotation: bool = False,
+) -> None:
+    """Dot factors per (keyframe, edge) summary, or one robust factor per dot (benchmark)."""
+    ok = np.flatnonzero((edge_of >= 0) & (info > 0))
+    extra = dots.mount_columns(mount, rotation) if (mount or rotation) else None
+    if summary == "per_dot":
+        # one factor per dot; GTSAM applies the Cauchy loss itself (no IRLS weights)
+        for i in ok:
+            cols = [extra[i]] if extra is not None else []
+            rows = np.hstack([[1.0], dots.offset[i], *cols])[None, :]
+            base = gtsam.noiseModel.Isotropic.Sigma(1, float(sigma[i]))
+            robust = gtsam.noiseModel.Robust.Create(
+                gtsam.noiseModel.mEstimator.Cauchy(k_white), base
+            )
+            graph.add(
+                dot_summary_factor(
+                    model, X(int(dots.key[i])), int(edge_of[i]), rows, robust, mount, rotation
+                )
+            )
+        return
+    order = np.lexsort((edge_of[ok], dots.key[ok]))
+    idx = ok[order]
+    kk, ee = dots.key[idx], edge_of[idx]
+    bounds = np.flatnonzero((np.diff(kk) != 0) | (np.diff(ee) != 0)) + 1
+    for grp in np.split(idx, bounds):
+        if len(grp) == 0:
+            continue
+        lat = extra[grp] if extra is not None else None
+        rows = summary_rows(dots.offset[grp], info[grp], summary, lat)
+        graph.add(
+            dot_summary_factor(
+                model, X(int(dots.key[grp[0]])), int(edge_of[grp[0]]), rows, None, mount, rotation
+            )
+        )
+
+
+def add_window_factors(
+    graph: gtsam.NonlinearFactorGraph,
+    config: Config,
+    model: WindowModel,
+    dots: AnchoredDots,
+    edge_of: IntArray,
+    weights: FloatArray,
+    rng_sigma: FloatArray,
+    odometry: Sequence[OdometryTerm],
+    n: int,
+    grouped: bool,
+    k0: int = 0,
+) -> None:
+    """The dot factors (IRLS ``weights``, σ ``rng_sigma`` per dot, m) of keyframes k0 ≤ k < n.
+
+    ``grouped``: with the odometry edges in block factors (``add_keyframe_factors``);
+    else separate dot factors (``add_dot_factors``), the odometry being elsewhere.
+    """
+    wc = config.window
+    info = weights / rng_sigma**2
+    rotation = wc.calibrate_mount_rotation
+    if grouped:
+        add_keyframe_factors(
+            graph, model, dots, edge_of, info, odometry, n, wc.calibrate_mount, rotation,
+            k0=k0, block=wc.factor_block_keyframes,
+        )  # fmt: skip
+    else:
+        add_dot_factors(
+            graph, model, dots, edge_of, info, wc.summary, rng_sigma,
+            wc.loss_scale_m / wc.dot_sigma_m, wc.calibrate_mount, rotation,
+        )  # fmt: skip
+
+
+def add_keyframe_factors(
+    graph: gtsam.NonlinearFactorGraph,
+    model: WindowModel,
+    dots: AnchoredDots,
+    edge_of: IntArray,
+    info: FloatArray,
+    odometry: Sequence[OdometryTerm],
+    n: int,
+    mount: bool = False,
+    rotation: bool = False,
+    k0: int = 0,
+    block: int = 1,
+) -> None:
+    """``_block_factor``s over keyframes k0 ≤ k < n: their odometry edges and dot summaries.
+
+    ``odometry[k − k0]`` is keyframe k's edge (``k0 > 0``: the live sliding
+    window). Blocks end at multiples of ``block`` keyframes (absolute indices),
+    so a sliding window that cuts at such a multiple never splits a factor.
+    """
+    ok = np.flatnonzero((edge_of >= 0) & (info > 0) & (dots.key >= k0) & (dots.key < n))
+    extra = dots.mount_columns(mount, rotation) if (mount or rotation) else None
+    order = np.lexsort((edge_of[ok], dots.key[ok]))
+    idx = ok[order]
+    kk, ee = dots.key[idx], edge_of[idx]
+    bounds = np.flatnonzero((np.diff(kk) != 0) | (np.diff(ee) != 0)) + 1
+    terms: dict[int, list[tuple[int, FloatArray]]] = {}
+    for grp in np.split(idx, bounds):
+        if len(grp) == 0:
+            continue
+        lat = extra[grp] if extra is not None else None
+        rows = summary_rows(dots.offset[grp], info[grp], "quadratic", lat)
+        terms.setdefault(int(dots.key[grp[0]]), []).append((int(edge_of[grp[0]]), rows))
+    block = max(int(block), 1)
+    a = k0
+    while a < n:
+        b = min((a // block + 1) * block, n)
+        items = []
+        for k in range(a, b):
+            odo = odometry[k - k0] if k - k0 < len(odometry) else None
+            dt = terms.get(k, [])
+            if odo is not None or dt:
+                items.append((k, odo, dt))
+        if items:
+            graph.add(block_factor(model, items, mount, rotation))
+        a = b
+
+
+# --------------------------------------------------------------------------- association
+
+
+@dataclass
+class AssociationStats:
+    """How the dots were tied to edges in the last round."""
+
+    n_dots: int = 0
+    n_assigned: int = 0
+    n_gated: int = 0  # no edge within the gate (clutter, or a dot off every edge)
+    n_inliers: int = 0  # Cauchy weight > 0.5
+    n_far_side: int = 0  # assigned dots farther than far_side_m from the laser
+    per_edge: list[int] = field(default_factory=list)
+    rounds: int = 0
+    changed_last_round: int = 0
+    gate_m: float = 0.0
+
+
+def associate(
+    dots_xy: FloatArray,
+    origins_xy: FloatArray,
+    corners: FloatArray,
+    gate_m: float,
+    *,
+    margin_m: float = 0.05,
+) -> tuple[IntArray, FloatArray]:
+    """Nearest edge of each dot that faces its ray; −1 when none is within ``gate_m``.
+
+    An edge qualifies when the ray (laser → dot) travels outward through it —
+    the inner face is seen from inside the window, which also keeps a dot on
+    the robot's left off an edge on its right — and the dot projects onto the
+    edge (within ``margin_m`` of its ends). Among those, the smallest distance
+    to the segment wins. Returns the edge index and the signed line distance
+    (m, positive outside) of each dot to its edge.
+    """
+    m = len(corners)
+    nxt = np.roll(corners, -1, axis=0)
+    seg = nxt - corners
+    length = np.linalg.norm(seg, axis=1)
+    tan = seg / length[:, None]
+    nrm = np.stack([tan[:, 1], -tan[:, 0]], axis=1)  # outward for counter-clockwise corners
+    rel = dots_xy[:, None, :] - corners[None, :, :]  # (D, M, 2)
+    signed = np.einsum("dmk,mk->dm", rel, nrm)
+    along = np.einsum("dmk,mk->dm", rel, tan)
+    over = np.maximum(0.0, np.maximum(-along, along - length[None, :]))
+    dist = np.hypot(signed, over)
+    ray = dots_xy - origins_xy
+    facing = (ray @ nrm.T) > 0.0
+    ok = facing & (over <= margin_m) & (dist <= gate_m)
+    dist = np.where(ok, dist, np.inf)
+    edge = np.argmin(dist, axis=1) if m else np.zeros(len(dots_xy), dtype=np.int64)
+    best = dist[np.arange(len(dots_xy)), edge]
+    edge = np.where(np.isfinite(best), edge, -1).astype(np.int64)
+    r = np.where(edge >= 0, signed[np.arange(len(dots_xy)), np.clip(edge, 0, None)], np.nan)
+    return edge, r
