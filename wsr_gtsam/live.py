@@ -1082,17 +1082,7 @@ class LiveRunner:
         if not self._anchored:
             return None
         if len(self._anchored) > 1:
-            a = self._anchored
-            self._anchored = [
-                FrameDots(
-                    keyframe=np.concatenate([d.keyframe for d in a]),
-                    offset=np.concatenate([d.offset for d in a]),
-                    side=np.concatenate([d.side for d in a]),
-                    stamps_ns=np.concatenate([d.stamps_ns for d in a]),
-                    ray_index=np.concatenate([d.ray_index for d in a]),
-                    lateral_m=np.concatenate([d.lateral_m for d in a]),
-                )
-            ]
+            self._anchored = [FrameDots.concatenate(self._anchored)]
         return self._anchored[0]
 
     def _refresh(self, stamp: int) -> None:

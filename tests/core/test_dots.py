@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 from tests.core.synthetic_scans import _dist_to_outline, l_shape, rectangle, synthetic_log
 from wsr_gtsam.config import ScanConfig
 from wsr_gtsam.core.dots import (
+    FrameDots,
     anchor_dots,
     interpolate_poses,
     near_side_mask,
@@ -114,3 +115,15 @@ def test_true_poses_place_every_dot_on_the_outline(corners, mount, direction) ->
     expect_side = -1 if direction == "ccw" else 1
     assert np.mean(dots.side[near] == expect_side) > 0.95
     assert np.median(dots.lateral_m[near]) == pytest.approx(0.15, abs=1e-6)
+
+
+def test_dots_anchored_scan_by_scan_concatenate_to_the_dots_anchored_at_once() -> None:
+    src_t = np.array([0, 10**9, 2 * 10**9])
+    src = np.array([[0.0, 0.0, 0.0], [1.0, 0.5, 0.8], [1.5, 1.5, 1.6]])
+    faces = [
+        _one_face(t, (0.02, 0.15 * (-1) ** i)) for i, t in enumerate(range(0, 2 * 10**9, 3 * 10**8))
+    ]
+    whole = anchor_dots(faces, src_t, src, src_t)
+    parts = FrameDots.concatenate([anchor_dots([f], src_t, src, src_t) for f in faces])
+    for name in ("keyframe", "offset", "side", "stamps_ns", "ray_index", "lateral_m"):
+        np.testing.assert_array_equal(getattr(parts, name), getattr(whole, name))

@@ -42,6 +42,18 @@ class FrameDots:
     def __len__(self) -> int:
         return len(self.keyframe)
 
+    @classmethod
+    def concatenate(cls, parts: Sequence[FrameDots]) -> FrameDots:
+        """The dots of ``parts`` in order (e.g. anchored scan by scan)."""
+        return FrameDots(
+            keyframe=np.concatenate([d.keyframe for d in parts]),
+            offset=np.concatenate([d.offset for d in parts]),
+            side=np.concatenate([d.side for d in parts]),
+            stamps_ns=np.concatenate([d.stamps_ns for d in parts]),
+            ray_index=np.concatenate([d.ray_index for d in parts]),
+            lateral_m=np.concatenate([d.lateral_m for d in parts]),
+        )
+
     def subset(self, mask: npt.NDArray[np.bool_] | IntArray) -> FrameDots:
         """The dots selected by a boolean mask or an index array."""
         return FrameDots(

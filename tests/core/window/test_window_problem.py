@@ -80,7 +80,7 @@ def test_anchor_dots_places_back_exactly() -> None:
     keys = ts[::7]
     dstamp = np.sort(rng.integers(ts[0], ts[-1], 30))
     dxy = rng.normal(size=(30, 2))
-    d = wp.anchor_dots(dstamp, dxy, np.ones(30), (0.0, 0.0), ts, poses, keys)
+    d = wp.anchor_ray_dots(dstamp, dxy, np.ones(30), (0.0, 0.0), ts, poses, keys)
     at = interpolate_poses(ts, poses, dstamp)
     expect = compose_points(at[np.arange(30)], dxy)
     got = d.world(interpolate_poses(ts, poses, keys))
@@ -89,8 +89,8 @@ def test_anchor_dots_places_back_exactly() -> None:
 
 
 def test_bad_inputs_raise_named_errors(lap: Synth) -> None:
-    with pytest.raises(InputError, match="anchor_dots"):
-        wp.anchor_dots(
+    with pytest.raises(InputError, match="anchor_ray_dots"):
+        wp.anchor_ray_dots(
             [0], [[np.nan, 0.0]], [1], (0, 0), lap.true_stamps, lap.true_poses, lap.key_stamps
         )
     empty = lap.dots.select(np.zeros(len(lap.dots), dtype=bool))

@@ -151,7 +151,7 @@ def synth(
                 st_.append(true_stamps[i])
                 xy.append([mount_x, side * r])
                 sides.append(side)
-    dots = wp.anchor_dots(
+    dots = wp.anchor_ray_dots(
         np.array(st_), np.array(xy), np.array(sides), (mount_x, 0.0), true_stamps, odom_poses,
         key_stamps,
     )  # fmt: skip

@@ -111,7 +111,7 @@ class AnchoredDots:
         )  # fmt: skip
 
 
-def anchor_dots(
+def anchor_ray_dots(
     dot_stamps_ns: npt.ArrayLike,
     dots_base_xy: npt.ArrayLike,
     sides: npt.ArrayLike,
@@ -122,7 +122,7 @@ def anchor_dots(
     *,
     drop_m: npt.ArrayLike | None = None,
 ) -> AnchoredDots:
-    """Tie base_link face dots to keyframes through a full-rate trajectory.
+    """Tie base_link face dots, with their rays, to keyframes through a full-rate trajectory.
 
     Each dot goes to the latest keyframe at or before its ray's instant (the
     first keyframe for earlier dots), as the live estimator sees them. Its
@@ -130,6 +130,10 @@ def anchor_dots(
     ``traj_poses`` (the EKF states): only the short relative motion since the
     keyframe comes from the trajectory, which is locally accurate. ``drop_m``:
     the laser's height above each dot (m), for the mount-rotation columns.
+
+    Unlike ``core.dots.anchor_dots`` (the Figure 11 stage dots, anchored to any
+    pose source's keyframe poses for the shape fit), these dots carry their ray
+    (laser origin, lateral direction, drop) for the graph's mount variables.
     """
     ts = np.asarray(dot_stamps_ns, dtype=np.int64)
     pb = np.asarray(dots_base_xy, dtype=float).reshape(-1, 2)
@@ -139,16 +143,16 @@ def anchor_dots(
     tp = np.asarray(traj_poses, dtype=float)
     ks = np.asarray(key_stamps_ns, dtype=np.int64)
     if not (len(ts) == len(pb) == len(sd)):
-        raise InputError(f"anchor_dots: {len(ts)} stamps, {len(pb)} dots, {len(sd)} sides")
+        raise InputError(f"anchor_ray_dots: {len(ts)} stamps, {len(pb)} dots, {len(sd)} sides")
     if tp.ndim != 2 or tp.shape[1] != 3 or len(tp) != len(tt) or len(tt) < 2:
-        raise InputError(f"anchor_dots: trajectory must be (≥2, 3), got {tp.shape}")
+        raise InputError(f"anchor_ray_dots: trajectory must be (≥2, 3), got {tp.shape}")
     if len(ks) == 0 or np.any(np.diff(ks) <= 0):
-        raise InputError("anchor_dots: keyframe stamps must be non-empty and increasing")
+        raise InputError("anchor_ray_dots: keyframe stamps must be non-empty and increasing")
     if not np.all(np.isfinite(pb)):
-        raise InputError("anchor_dots: dots must be finite")
+        raise InputError("anchor_ray_dots: dots must be finite")
     drop = None if drop_m is None else np.asarray(drop_m, dtype=float).ravel()
     if drop is not None and len(drop) != len(ts):
-        raise InputError(f"anchor_dots: {len(ts)} stamps, {len(drop)} heights")
+        raise InputError(f"anchor_ray_dots: {len(ts)} stamps, {len(drop)} heights")
     key = np.clip(np.searchsorted(ks, ts, side="right") - 1, 0, len(ks) - 1).astype(np.int64)
     at = interpolate_poses(tt, tp, ts)
     kp = interpolate_poses(tt, tp, ks)[key]
@@ -391,7 +395,7 @@ def problem_from_estimator(
     drop = None
     if sensor_height_m is not None:
         drop = sensor_height_m - fa.xyz[inside, 2]
-    dots = anchor_dots(
+    dots = anchor_ray_dots(
         st[inside], fa.xyz[inside, :2], fa.side[inside], sensor_base_xy, ekf.stamps_ns, ekf.poses,
         key_stamps, drop_m=drop,
     )  # fmt: skip
