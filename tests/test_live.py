@@ -478,7 +478,7 @@ def test_window_refresh_thread_gives_the_in_loop_answer() -> None:
     """Seed, then a warm refresh on a grown prefix, on the worker thread and inline: the same."""
     from wsr_gtsam.core.window import LiveWindowGraph, problem_from_estimator, solve_window_graph
     from wsr_gtsam.io.log import LogReader
-    from wsr_gtsam.live import _WindowWorker
+    from wsr_gtsam.live.runner import _WindowWorker
     from wsr_gtsam.pipeline import mount_from
 
     cfg = preset("default")

@@ -50,6 +50,8 @@ from wsr_gtsam.core.graph import (
     PoseGraph,
     eq19_covariance,
     odometry_model_covariance,
+    pose_values,
+    to_gtsam,
 )
 from wsr_gtsam.core.keyframes import Keyframe, KeyframeSelector
 from wsr_gtsam.core.loops import LoopDetector
@@ -172,6 +174,27 @@ class Estimator:
     @property
     def pending_scans(self) -> int:
         return len(self._scans)
+
+    def rebuild_solver(self, solver: IncrementalSolver) -> None:
+        """Continue on a fresh ``solver`` after the current one failed (e.g. an iSAM2 update).
+
+        The whole pose graph is re-solved by batch LM and ``solver`` started from
+        that solution; its newest pose becomes the next keyframe's initial guess.
+        Raises ``EstimationError`` when the fresh solver cannot take the graph either.
+        """
+        sol = solve_lm(self.graph, covariances=False)
+        g, _ = to_gtsam(self.graph)
+        solver.add_factors(g, pose_values(sol.poses))
+        solver.n = self.graph.n
+        try:
+            solver.update()
+        except Exception as again:
+            k = len(self.keyframes) - 1
+            raise EstimationError(
+                f"iSAM2 could not be rebuilt after a failure at keyframe {k}: {again}"
+            ) from None
+        self.solver = solver
+        self._last_opt = sol.poses[-1].copy()
 
     def _stamp(self, topic: str, stamp: object) -> int:
         if isinstance(stamp, bool) or not isinstance(stamp, int | np.integer):

@@ -59,10 +59,9 @@ from wsr_gtsam.core.dots import FrameDots, anchor_dots, place
 from wsr_gtsam.core.estimate import Estimate, Loop
 from wsr_gtsam.core.estimator import Estimator
 from wsr_gtsam.core.frames import FrameTracker
-from wsr_gtsam.core.graph import pose_values, to_gtsam
 from wsr_gtsam.core.metrics import WindowShapeLike
 from wsr_gtsam.core.shape import WindowShape, fit_window, refine_window
-from wsr_gtsam.core.solvers import IncrementalSolver, solve_lm
+from wsr_gtsam.core.solvers import IncrementalSolver
 from wsr_gtsam.core.window import LiveWindowEstimate, LiveWindowGraph
 from wsr_gtsam.errors import ConfigError, EstimationError, InputError, WsrError
 from wsr_gtsam.records import (
@@ -1024,20 +1023,7 @@ class LiveRunner:
             exc,
         )
         t0 = time.perf_counter()
-        sol = solve_lm(est.graph, covariances=False)
-        solver = self._solver_factory()
-        g, _ = to_gtsam(est.graph)
-        solver.add_factors(g, pose_values(sol.poses))
-        solver.n = est.graph.n
-        try:
-            solver.update()
-        except Exception as again:
-            raise EstimationError(
-                f"iSAM2 could not be rebuilt after a failure at keyframe {k}: {again}"
-            ) from None
-        est.solver = solver
-        # the estimator carries its newest optimised pose forward as the next initial guess
-        est._last_opt = sol.poses[-1].copy()
+        est.rebuild_solver(self._solver_factory())
         self._recoveries += 1
         log.warning(
             "iSAM2 rebuilt from the LM solution (%d keyframes, %d loops) in %.1f ms",
