@@ -11,20 +11,25 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
+import numpy.typing as npt
 
 from wsr_gtsam.config import Config, TopicsConfig
 from wsr_gtsam.core.estimate import Calibration, Estimate
 from wsr_gtsam.core.estimator import Estimator
 from wsr_gtsam.core.frames import STAGES, FrameTracker, StageDots, stage_dots
-from wsr_gtsam.core.metrics import StageError, truth_error
+from wsr_gtsam.core.metrics import StageError, WindowShapeLike, truth_error
+from wsr_gtsam.core.scan import ExtractionStats
 from wsr_gtsam.core.shape import WindowShape, fit_window, fit_window_mc
-from wsr_gtsam.errors import EstimationError
+from wsr_gtsam.core.window import WindowGraphResult, solve_for_estimator
+from wsr_gtsam.errors import ConfigError, EstimationError
+from wsr_gtsam.io.log import LogReader, LogSummary
+from wsr_gtsam.io.results import PlacedDots, ResultPaths, write_result_folder
 from wsr_gtsam.records import Mount, Record, TruePose, WindowTruth
 from wsr_gtsam.types import FloatArray, IntArray
 
@@ -58,10 +63,10 @@ class RunResult:
     truth_poses: tuple[IntArray, FloatArray] | None = None
     truth_error: dict[str, StageError] | None = None
     timings_s: dict[str, float] = field(default_factory=dict)
-    log_summary: Any = None  # wsr_gtsam.io.log.LogSummary when read from a file
-    extraction: Any = None  # wsr_gtsam.core.scan.ExtractionStats
-    window_graph: Any = None  # wsr_gtsam.core.window.batch.WindowGraphResult (default preset)
-    paths: Any = None  # wsr_gtsam.io.results.ResultPaths once written
+    log_summary: LogSummary | None = None  # when read from a file
+    extraction: ExtractionStats | None = None
+    window_graph: WindowGraphResult | None = None  # the default preset's frame-aware solve
+    paths: ResultPaths | None = None  # once written
     warnings: list[str] = field(default_factory=list)
 
     def shapes(self) -> dict[str, WindowShape | str | None]:
@@ -77,7 +82,7 @@ class RunResult:
         return {n: s.dots.xy for n, s in self.stages.items() if s.dots is not None}
 
 
-def calibration_of(window_graph: Any, config: Config) -> Calibration | None:
+def calibration_of(window_graph: WindowGraphResult | None, config: Config) -> Calibration | None:
     """The calibration a window-graph solve estimated, or None (paper preset, or no solve)."""
     if window_graph is None:
         return None
@@ -117,8 +122,6 @@ def mount_from(config: Config, logged: Mount | None) -> tuple[Mount, str]:
 
 def remap_topics(topics: TopicsConfig, remaps: Iterable[str]) -> TopicsConfig:
     """Apply ``NAME=TOPIC`` remaps (NAME a ``TopicsConfig`` field: ``odom=/wheel/odom``)."""
-    from wsr_gtsam.errors import ConfigError
-
     changes: dict[str, str] = {}
     names = {f.name for f in dataclasses.fields(TopicsConfig)}
     for item in remaps:
@@ -164,7 +167,7 @@ def solve_stages(
     config: Config,
     *,
     solver: str | None = None,
-) -> tuple[Estimate, dict[str, StageResult], Any, dict[str, float]]:
+) -> tuple[Estimate, dict[str, StageResult], WindowGraphResult | None, dict[str, float]]:
     """Final batch solve, frame dots of each stage, window fits (and the window graph)."""
     timings: dict[str, float] = {}
     t = time.perf_counter()
@@ -172,8 +175,6 @@ def solve_stages(
     timings["solve"] = time.perf_counter() - t
     window_graph = None
     if config.window.enabled:
-        from wsr_gtsam.core.window import solve_for_estimator
-
         t = time.perf_counter()
         window_graph = solve_for_estimator(est, tracker, estimate, config)
         estimate = dataclasses.replace(
@@ -237,8 +238,6 @@ def optimize_log(
     ``solver`` overrides ``config.adjust.solver`` for the pose adjustment
     (``isam2``, ``lm`` or ``plain``). Raises ``WsrError`` subclasses only.
     """
-    from wsr_gtsam.io.log import LogReader
-
     timings: dict[str, float] = {}
     t = time.perf_counter()
     with LogReader(path, config.topics) as reader:
@@ -288,7 +287,7 @@ def assemble_result(
     window_truth: WindowTruth | None,
     truth: list[TruePose],
     tracker: FrameTracker,
-    window_graph: Any,
+    window_graph: WindowGraphResult | None,
     timings: dict[str, float],
 ) -> RunResult:
     """The RunResult of a finished run (batch or live), with its errors against any truth."""
@@ -332,22 +331,43 @@ def truth_errors(result: RunResult) -> dict[str, StageError]:
 
 def write_rrd(result: RunResult, rrd: str | Path) -> Path:
     """Save the run as a Rerun recording (``.rrd``)."""
+    # lazy: importing rerun-sdk takes about a second, which only runs writing a .rrd pay
     from wsr_gtsam.viz.rerun_sink import RerunSink
 
-    truth_corners = None if result.truth is None else np.array(result.truth.corners)
     with RerunSink("wsr", save_path=rrd) as sink:
-        sink.log_result(
-            result.estimate,
-            dots_by_stage=result.dots_xy(),
-            shapes_by_stage=result.shapes(),
-            truth_corners=truth_corners,
-            truth_poses=result.truth_poses,
-        )
+        log_run_result(sink, result)
     return Path(rrd)
+
+
+class ResultSink(Protocol):
+    """A sink that draws a whole result (``wsr_gtsam.viz.rerun_sink.RerunSink`` fits)."""
+
+    def log_result(
+        self,
+        estimate: Estimate,
+        *,
+        dots_by_stage: Mapping[str, npt.ArrayLike] | None = None,
+        shapes_by_stage: Mapping[str, WindowShapeLike | str | None] | None = None,
+        truth_corners: npt.ArrayLike | None = None,
+        truth_poses: tuple[npt.ArrayLike, npt.ArrayLike] | None = None,
+    ) -> None: ...
+
+
+def log_run_result(sink: ResultSink, result: RunResult) -> None:
+    """Draw a run's result on ``sink``: its stages, their dots and windows, loops, truth."""
+    truth_corners = None if result.truth is None else np.array(result.truth.corners)
+    sink.log_result(
+        result.estimate,
+        dots_by_stage=result.dots_xy(),
+        shapes_by_stage=result.shapes(),
+        truth_corners=truth_corners,
+        truth_poses=result.truth_poses,
+    )
 
 
 def write_report(result: RunResult, path: str | Path) -> Path:
     """Render ``report.png`` (the paper's Figures 11–14) for a run."""
+    # lazy: matplotlib takes about half a second to import, only for the report
     from wsr_gtsam.viz.report import render_report
 
     truth_corners = None if result.truth is None else np.array(result.truth.corners)
@@ -364,10 +384,8 @@ def write_report(result: RunResult, path: str | Path) -> Path:
 
 def write_outputs(
     result: RunResult, out_dir: str | Path, *, rrd: str | Path | None = None, report: bool = True
-) -> Any:
+) -> ResultPaths:
     """Write the result folder of DESIGN.md (and the ``.rrd`` when asked)."""
-    from wsr_gtsam.io.results import PlacedDots, write_result_folder
-
     extra: dict[str, Callable[[Path], object]] = {}
     if report:
         extra["report.png"] = lambda p: write_report(result, p)

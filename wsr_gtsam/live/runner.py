@@ -1,7 +1,7 @@
-"""Live: the one incremental estimator fed as messages arrive, streamed to a sink.
+"""The live runner: the one incremental estimator fed as messages arrive, drawn on a sink.
 
-The library behind ``wsr live``. A :class:`Source` (a replayed log, a list of
-records, or the hardware drivers) is read by a reader thread into a bounded
+The library behind ``wsr live``. A ``Source`` (``live.sources``: a replayed
+log, a list of records, or the hardware drivers) is read by a reader thread into a bounded
 queue; the main thread releases records in stamp order through a bounded
 reorder window and feeds them to the same :class:`~wsr_gtsam.core.estimator.Estimator`
 that ``wsr optimize`` uses (each keyframe → one iSAM2 update, each loop → loop
@@ -17,12 +17,12 @@ of keyframes, window and calibration; the newest ``window_keyframes`` optimised,
 the older ones summarised) is asked for and run on a background
 thread as soon as the previous one is done; each result goes to the sink (stage
 ``window_graph``), to ``/wsr/window`` and ``/wsr/window_graph/path``, and its
-latency into :class:`LiveResult` / ``live_stats.json``. When the input ends (or
+latency into ``LiveResult`` / ``live_stats.json``. When the input ends (or
 on SIGINT/SIGTERM) the batch stages of
 :func:`wsr_gtsam.pipeline.solve_stages` run over exactly what was received, so
 the result equals ``wsr optimize`` over the recording.
 
-Robustness (each counted in :class:`LiveResult` and logged):
+Robustness (each counted in ``LiveResult`` and logged):
 
 * a stalled source: no data for ``stall_s`` → one warning; carries on when data returns;
 * late or out-of-order messages: reordered by stamp within ``reorder_window_s``;
@@ -38,15 +38,13 @@ from __future__ import annotations
 import collections
 import contextlib
 import dataclasses
-import heapq
-import json
 import logging
 import math
 import signal
 import threading
 import time
-from collections.abc import Callable, Iterable, Iterator, Mapping
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
 from typing import Any, Protocol
@@ -54,25 +52,36 @@ from typing import Any, Protocol
 import numpy as np
 import numpy.typing as npt
 
-from wsr_gtsam.config import Config, TopicsConfig
+from wsr_gtsam.config import Config
 from wsr_gtsam.core.dots import FrameDots, anchor_dots, place
-from wsr_gtsam.core.estimate import Estimate, Loop
+from wsr_gtsam.core.estimate import Loop
 from wsr_gtsam.core.estimator import Estimator
 from wsr_gtsam.core.frames import FrameTracker
-from wsr_gtsam.core.metrics import WindowShapeLike
 from wsr_gtsam.core.shape import WindowShape, fit_window, refine_window
 from wsr_gtsam.core.solvers import IncrementalSolver
-from wsr_gtsam.core.window import LiveWindowEstimate, LiveWindowGraph
+from wsr_gtsam.core.window import (
+    LiveWindowEstimate,
+    LiveWindowGraph,
+    WindowProblem,
+    problem_from_estimator,
+)
 from wsr_gtsam.errors import ConfigError, EstimationError, InputError, WsrError
+from wsr_gtsam.io import ros_types as rt
+from wsr_gtsam.io.log import LogWriter
+from wsr_gtsam.live.reorder import ReorderBuffer
+from wsr_gtsam.live.results import LatencyStats, LiveResult, write_live_result
+from wsr_gtsam.live.sources import Source
+from wsr_gtsam.pipeline import (
+    ResultSink,
+    assemble_result,
+    log_run_result,
+    mount_from,
+    solve_stages,
+)
 from wsr_gtsam.records import (
-    Command,
-    Imu,
-    Mount,
     Odometry,
     Record,
     Scan,
-    TruePose,
-    WindowTruth,
 )
 from wsr_gtsam.types import FloatArray, IntArray
 
@@ -86,451 +95,12 @@ WINDOW_PATH_TOPIC = "/wsr/window_graph/path"  # keyframes of the frame-aware ref
 PATH_TYPE = "nav_msgs/msg/Path"
 DOTS_TYPE = "sensor_msgs/msg/PointCloud2"
 WINDOW_TYPE = "geometry_msgs/msg/PolygonStamped"
-LIVE_STATS_FILE = "live_stats.json"
-
-# Tie order of equal stamps: the log reader's (and simulator's) order, so a live
-# run releases exactly the sequence a batch run reads.
-_RANK: dict[type, int] = {Command: 0, Odometry: 1, Imu: 2, Scan: 3, TruePose: 4}
-
-
-def _topic_of(record: object, topics: TopicsConfig) -> str:
-    names = {
-        Command: topics.cmd_vel,
-        Odometry: topics.odom,
-        Imu: topics.imu,
-        Scan: topics.scan,
-        TruePose: topics.ground_truth,
-    }
-    return names.get(type(record), type(record).__name__)
-
-
-# --------------------------------------------------------------------------- sources
-
-
-class Source(Protocol):
-    """Where live records come from. Iterating blocks until the next record is there
-    and ends when the source does; ``close()`` (from another thread) makes it end soon."""
-
-    name: str
-    mount: Mount | None  # base_link → laser, None: take it from the configuration
-    window_truth: WindowTruth | None
-
-    def __iter__(self) -> Iterator[Record]: ...
-
-    def close(self) -> None: ...
-
-
-class RecordsSource:
-    """Records from any iterable, paced by their stamps at ``rate``× real time (None: no pacing).
-
-    ``due(record)`` is the monotonic time (s) a record is scheduled for, so the
-    runner can say how far behind schedule it is. Records whose stamp lies
-    before one already sent (out of order) are sent at once.
-    """
-
-    def __init__(
-        self,
-        records: Iterable[Record],
-        rate: float | None = None,
-        *,
-        name: str = "records",
-        mount: Mount | None = None,
-        window_truth: WindowTruth | None = None,
-    ) -> None:
-        if rate is not None and not (math.isfinite(rate) and rate > 0):
-            raise ConfigError(f"live rate: expected a positive number or max, got {rate}")
-        self.name = name
-        self.mount = mount
-        self.window_truth = window_truth
-        self.rate = rate
-        self._records = records
-        self._stop = threading.Event()
-        self._t0: float | None = None
-        self._s0 = 0
-
-    def due(self, record: Record) -> float | None:
-        """Monotonic time (s) the record is due; None when not paced."""
-        if self.rate is None or self._t0 is None:
-            return None
-        return self._t0 + (record.stamp_ns - self._s0) * 1e-9 / self.rate
-
-    def __iter__(self) -> Iterator[Record]:
-        for rec in self._records:
-            if self._stop.is_set():
-                return
-            if self._t0 is None:
-                self._t0, self._s0 = time.monotonic(), rec.stamp_ns
-            due = self.due(rec)
-            if due is not None:
-                wait = due - time.monotonic()
-                if wait > 0 and self._stop.wait(wait):
-                    return
-            yield rec
-
-    def close(self) -> None:
-        self._stop.set()
-
-
-class ReplaySource(RecordsSource):
-    """A log (``.mcap`` or rosbag2 directory) replayed in stamp order at ``rate``× (None: max)."""
-
-    def __init__(
-        self,
-        path: str | Path,
-        rate: float | None = 1.0,
-        *,
-        topics: TopicsConfig = TopicsConfig(),  # noqa: B008 - frozen, so sharing is safe
-    ) -> None:
-        from wsr_gtsam.io.log import LogReader
-
-        self.reader = LogReader(path, topics)
-        self.summary = self.reader.summary()
-        super().__init__(
-            self.reader.records(),
-            rate,
-            name=str(path),
-            mount=self.reader.mount,
-            window_truth=self.reader.window_truth,
-        )
-
-    @property
-    def inline(self) -> bool:
-        """Unpaced, from memory: iterating never waits, so the runner needs no reader thread."""
-        return self.rate is None
-
-    def __iter__(self) -> Iterator[Record]:
-        try:
-            yield from super().__iter__()
-        finally:
-            self.reader.close()
-
-
-class HardwareSource:
-    """The robot: wheel base (commands, odometry) and RPLIDAR (scans) via ``drivers/``.
-
-    One loop at ``rate_hz`` asks the optional controller (tele-op or a script, as
-    for ``wsr record``) for a velocity, sends it, reads odometry and collects the
-    lidar's scans; device losses and returns are logged as warnings and the loop
-    carries on. The motors are stopped when the iteration ends. Stamps are the
-    drivers' wall-clock stamps.
-    """
-
-    def __init__(
-        self,
-        lidar_port: str | None,
-        base_port: str | None,
-        *,
-        controller: Callable[[float], tuple[float, float] | None] | None = None,
-        lidar_config: Any = None,
-        base_config: Any = None,
-        mount: Mount | None = None,
-        rate_hz: float = 30.0,
-    ) -> None:
-        from wsr_gtsam.errors import DeviceError
-
-        if lidar_port is None and base_port is None:
-            raise DeviceError("live: give a lidar port, a base port, or both")
-        if controller is not None and base_port is None:
-            raise DeviceError("live: a controller needs a base port to drive")
-        if not (math.isfinite(rate_hz) and rate_hz > 0):
-            raise DeviceError(f"live: rate_hz must be positive, got {rate_hz}")
-        self.name = f"hardware(lidar={lidar_port}, base={base_port})"
-        self.mount = mount
-        self.window_truth: WindowTruth | None = None
-        self.lidar_port, self.base_port = lidar_port, base_port
-        self.controller = controller
-        self.lidar_config, self.base_config = lidar_config, base_config
-        self.rate_hz = rate_hz
-        self._stop = threading.Event()
-
-    def __iter__(self) -> Iterator[Record]:
-        from drivers.base import Base
-        from drivers.lidar import Lidar
-        from drivers.recorder import StopRecording
-        from wsr_gtsam.errors import DeviceError
-
-        period = 1.0 / self.rate_hz
-        with contextlib.ExitStack() as stack:
-            base = lidar = None
-            if self.base_port is not None:
-                base = stack.enter_context(Base(self.base_port, self.base_config))
-            if self.lidar_port is not None:
-                lidar = stack.enter_context(Lidar(self.lidar_port, self.lidar_config))
-            start = time.monotonic()
-            next_tick = start
-            try:
-                while not self._stop.is_set():
-                    if base is not None:
-                        if self.controller is not None:
-                            try:
-                                u = self.controller(time.monotonic() - start)
-                            except StopRecording:
-                                return
-                            if u is not None:
-                                with contextlib.suppress(DeviceError):  # reported as events
-                                    base.command(*u)
-                        try:
-                            odo = base.read_odometry()
-                        except DeviceError:
-                            odo = None
-                        yield from base.poll_commands()
-                        if odo is not None:
-                            yield odo
-                        while not base.events.empty():
-                            _, _, text = base.events.get_nowait()
-                            log.warning("base: %s", text)
-                    if lidar is not None:
-                        for ev in lidar.events():
-                            log.warning("lidar: %s", ev.message)
-                        yield from lidar.poll()
-                    next_tick += period
-                    delay = next_tick - time.monotonic()
-                    if delay > 0:
-                        self._stop.wait(delay)
-                    else:
-                        next_tick = time.monotonic()  # fell behind: do not try to catch up
-            finally:
-                if base is not None:
-                    with contextlib.suppress(WsrError):
-                        base.stop_motors()
-
-    def close(self) -> None:
-        self._stop.set()
-
-
-# --------------------------------------------------------------------------- reordering
-
-
-class ReorderBuffer:
-    """Releases records in stamp order once they are ``window_ns`` older than the newest.
-
-    A record whose stamp lies before the last released one arrived too late to
-    be put in order: it is dropped and counted per topic (``dropped``).
-    """
-
-    def __init__(self, window_ns: int, topics: TopicsConfig = TopicsConfig()) -> None:  # noqa: B008
-        if window_ns < 0:
-            raise ConfigError(f"live reorder window must be ≥ 0, got {window_ns} ns")
-        self.window_ns = int(window_ns)
-        self.topics = topics
-        self.dropped: dict[str, int] = {}
-        self._heap: list[tuple[int, int, int, Record, float]] = []
-        self._seq = 0
-        self._newest: int | None = None
-        self._released: int | None = None
-
-    def __len__(self) -> int:
-        return len(self._heap)
-
-    def push(self, record: Record, due: float) -> list[tuple[Record, float]]:
-        """Add one record (``due``: its schedule time, carried along); returns what is released."""
-        stamp = record.stamp_ns
-        if isinstance(stamp, bool) or not isinstance(stamp, int | np.integer):
-            raise InputError(
-                f"{_topic_of(record, self.topics)} message: stamp {stamp!r} "
-                "is not integer nanoseconds"
-            )
-        stamp = int(stamp)
-        if self._released is not None and stamp < self._released:
-            topic = _topic_of(record, self.topics)
-            n = self.dropped.get(topic, 0) + 1
-            self.dropped[topic] = n
-            if n <= 5 or n % 100 == 0:
-                log.warning(
-                    "%s message at stamp %d ns arrived %.3f s after newer data was processed "
-                    "(reorder window %.3f s): dropped (%d so far)",
-                    topic,
-                    stamp,
-                    (self._released - stamp) * 1e-9,
-                    self.window_ns * 1e-9,
-                    n,
-                )
-            return []
-        heapq.heappush(self._heap, (stamp, _RANK.get(type(record), 9), self._seq, record, due))
-        self._seq += 1
-        if self._newest is None or stamp > self._newest:
-            self._newest = stamp
-        upto = self._newest - self.window_ns
-        if self._heap[0][0] > upto:  # the common case: nothing old enough yet
-            return []
-        return self._release(upto)
-
-    def flush(self) -> list[tuple[Record, float]]:
-        """Release everything held (end of input, or the source went quiet)."""
-        if not self._heap:
-            return []
-        return self._release(max(h[0] for h in self._heap))
-
-    def _release(self, upto: int) -> list[tuple[Record, float]]:
-        out: list[tuple[Record, float]] = []
-        while self._heap and self._heap[0][0] <= upto:
-            stamp, _, _, rec, due = heapq.heappop(self._heap)
-            self._released = stamp
-            out.append((rec, due))
-        return out
-
-
-# --------------------------------------------------------------------------- results
-
-
-@dataclass(frozen=True)
-class LatencyStats:
-    """Processing time of one kind of update (ms): count, median, p99, max."""
-
-    n: int
-    median_ms: float
-    p99_ms: float
-    max_ms: float
-
-    @classmethod
-    def of(cls, seconds: Iterable[float]) -> LatencyStats:
-        a = np.asarray(list(seconds), dtype=float) * 1e3
-        if a.size == 0:
-            return cls(0, math.nan, math.nan, math.nan)
-        return cls(
-            int(a.size),
-            float(np.median(a)),
-            float(np.percentile(a, 99)),
-            float(a.max()),
-        )
-
-    def as_dict(self) -> dict[str, float | int | None]:
-        def num(v: float) -> float | None:
-            return None if math.isnan(v) else v
-
-        return {
-            "n": self.n,
-            "median_ms": num(self.median_ms),
-            "p99_ms": num(self.p99_ms),
-            "max_ms": num(self.max_ms),
-        }
-
-
-@dataclass
-class LiveResult:
-    """What a live run produced: the batch-equivalent result plus how the live part went.
-
-    ``run`` is the :class:`~wsr_gtsam.pipeline.RunResult` of the batch stages
-    over what was received (``run.estimate`` is the final LM estimate);
-    ``live_estimate`` is the iSAM2 estimate at the end of the input.
-    """
-
-    run: Any  # wsr_gtsam.pipeline.RunResult
-    live_estimate: Estimate | None
-    keyframe_latency: LatencyStats
-    loop_latency: LatencyStats
-    scan_latency: LatencyStats
-    wall_s: float  # first record to end of input (the final batch pass excluded)
-    data_span_s: float  # stamp span of the processed records
-    n_records: int
-    late_dropped: dict[str, int] = field(default_factory=dict)
-    invalid_dropped: int = 0
-    stalls: int = 0
-    longest_stall_s: float = 0.0
-    max_behind_s: float = 0.0  # furthest behind the source's schedule (or its arrival)
-    behind_at_end_s: float = 0.0
-    max_queue_depth: int = 0
-    queue_size: int = 0
-    recoveries: int = 0  # iSAM2 failures recovered by a batch LM re-solve
-    refreshes: int = 0
-    finish_s: float = 0.0  # the final batch pass
-    stopped_by: str = "end of input"
-    record_path: Path | None = None
-    loops_live: list[Loop] = field(default_factory=list)  # the loops iSAM2 took
-    # frame-aware (window graph) refreshes while driving (``config.window.enabled``)
-    window_refreshes: int = 0
-    window_seeds: int = 0  # refreshes that were a batch solve of the prefix
-    window_failures: int = 0  # requests that gave no window (too little data, or a failure)
-    window_latency: LatencyStats = field(default_factory=lambda: LatencyStats.of(()))
-    window_max_gap_s: float = math.nan  # longest stamp time between two refreshes' data
-    window_first_s: float = math.nan  # stamp time of the first refresh's data since the start
-    live_window: LiveWindowEstimate | None = None  # the last refresh
-
-    @property
-    def window_refresh_rate(self) -> float:
-        """Frame-aware refreshes per second of data."""
-        return self.window_refreshes / self.data_span_s if self.data_span_s > 0 else 0.0
-
-    @property
-    def realtime_factor(self) -> float:
-        """Seconds of data processed per second of wall time."""
-        return self.data_span_s / self.wall_s if self.wall_s > 0 else math.inf
-
-    def stats_dict(self) -> dict[str, Any]:
-        """Everything above as JSON-ready values (``live_stats.json``)."""
-        rtf = self.realtime_factor
-        return {
-            "stopped_by": self.stopped_by,
-            "n_records": self.n_records,
-            "wall_s": self.wall_s,
-            "data_span_s": self.data_span_s,
-            "realtime_factor": None if math.isinf(rtf) else rtf,
-            "finish_s": self.finish_s,
-            "latency": {
-                "keyframe": self.keyframe_latency.as_dict(),
-                "loop": self.loop_latency.as_dict(),
-                "scan": self.scan_latency.as_dict(),
-                "window_refresh": self.window_latency.as_dict(),
-            },
-            "late_dropped": dict(self.late_dropped),
-            "invalid_dropped": self.invalid_dropped,
-            "stalls": self.stalls,
-            "longest_stall_s": self.longest_stall_s,
-            "max_behind_s": self.max_behind_s,
-            "behind_at_end_s": self.behind_at_end_s,
-            "max_queue_depth": self.max_queue_depth,
-            "queue_size": self.queue_size,
-            "isam2_recoveries": self.recoveries,
-            "refreshes": self.refreshes,
-            "window_graph": {
-                "refreshes": self.window_refreshes,
-                "per_s_of_data": self.window_refresh_rate,
-                "seeds": self.window_seeds,
-                "failures": self.window_failures,
-                "latency": self.window_latency.as_dict(),
-                "max_gap_s": None if math.isnan(self.window_max_gap_s) else self.window_max_gap_s,
-                "first_s": None if math.isnan(self.window_first_s) else self.window_first_s,
-            },
-            "loops_live": [[lp.s, lp.e] for lp in self.loops_live],
-            "record_path": None if self.record_path is None else str(self.record_path),
-        }
-
-    def summary_lines(self) -> list[str]:
-        """A few lines for the CLI to print at the end."""
-
-        def lat(name: str, s: LatencyStats) -> str:
-            if s.n == 0:
-                return f"{name}: none"
-            return (
-                f"{name}: {s.n} updates, median {s.median_ms:.3f} ms, "
-                f"p99 {s.p99_ms:.3f} ms, max {s.max_ms:.3f} ms"
-            )
-
-        dropped = sum(self.late_dropped.values())
-        return [
-            f"live: {self.n_records} records, {self.data_span_s:.1f} s of data in "
-            f"{self.wall_s:.2f} s ({self.realtime_factor:.1f}× real time), "
-            f"stopped by {self.stopped_by}",
-            lat("keyframe update", self.keyframe_latency),
-            lat("loop update", self.loop_latency),
-            lat("window graph refresh", self.window_latency)
-            + (
-                f"; {self.window_refresh_rate:.2f} per s of data, longest gap "
-                f"{self.window_max_gap_s:.2f} s"
-                if self.window_refreshes
-                else ""
-            ),
-            f"behind schedule: max {self.max_behind_s:.3f} s, at the end "
-            f"{self.behind_at_end_s:.3f} s; queue max {self.max_queue_depth}/{self.queue_size}",
-            f"late drops {dropped}, invalid drops {self.invalid_dropped}, stalls {self.stalls}, "
-            f"iSAM2 recoveries {self.recoveries}",
-        ]
 
 
 # --------------------------------------------------------------------------- the runner
 
 
-class LiveSink(Protocol):
+class LiveSink(ResultSink, Protocol):
     """What the runner draws with (``wsr_gtsam.viz.rerun_sink.RerunSink`` fits)."""
 
     def log_trajectory(
@@ -539,15 +109,6 @@ class LiveSink(Protocol):
     def log_dots(self, stage: str, xy: npt.ArrayLike) -> None: ...
     def log_window(self, stage: str, corners: npt.ArrayLike, label: str | None = None) -> None: ...
     def log_loops(self, poses: npt.ArrayLike, loops: Iterable[Loop]) -> None: ...
-    def log_result(
-        self,
-        estimate: Estimate,
-        *,
-        dots_by_stage: Mapping[str, npt.ArrayLike] | None = None,
-        shapes_by_stage: Mapping[str, WindowShapeLike | str | None] | None = None,
-        truth_corners: npt.ArrayLike | None = None,
-        truth_poses: tuple[npt.ArrayLike, npt.ArrayLike] | None = None,
-    ) -> None: ...
     def flush(self) -> None: ...
 
 
@@ -661,7 +222,7 @@ class _WindowWorker:
     def __init__(self, graph: LiveWindowGraph, *, threaded: bool) -> None:
         self.graph = graph
         self._cond = threading.Condition(threading.Lock())
-        self._job: tuple[Any, float, int] | None = None
+        self._job: tuple[WindowProblem, float, int] | None = None
         self._busy = False
         self._closed = False
         self.ready = False  # results wait in ``take`` (read without the lock: a hint)
@@ -674,7 +235,7 @@ class _WindowWorker:
     def idle(self) -> bool:
         return not self._busy and self._job is None and not self._closed
 
-    def submit(self, problem: Any, t_request: float, stamp: int) -> None:
+    def submit(self, problem: WindowProblem, t_request: float, stamp: int) -> None:
         """Refresh over ``problem`` (a ``WindowProblem``); ``t_request``: monotonic s."""
         if self._thread is None:
             self._run((problem, t_request, stamp))
@@ -712,7 +273,7 @@ class _WindowWorker:
             assert job is not None
             self._run(job)
 
-    def _run(self, job: tuple[Any, float, int]) -> None:
+    def _run(self, job: tuple[WindowProblem, float, int]) -> None:
         problem, t_request, stamp = job
         est: LiveWindowEstimate | None = None
         why: str | None = None
@@ -749,8 +310,6 @@ class LiveRunner:
         options: LiveOptions = LiveOptions(),
         solver_factory: Callable[[], IncrementalSolver] | None = None,
     ) -> None:
-        from wsr_gtsam.pipeline import mount_from
-
         self.config = config
         self.source = source
         self.sink = sink
@@ -767,7 +326,7 @@ class LiveRunner:
         self._stop = threading.Event()
         self._stop_reason = "end of input"
         self._reader_error: BaseException | None = None
-        self._writer: Any = None
+        self._writer: LogWriter | None = None
         # live bookkeeping
         self._kf_lat: list[float] = []
         self._loop_lat: list[float] = []
@@ -859,8 +418,6 @@ class LiveRunner:
         """Consume the source until it ends or ``stop()``; then the batch stages. Blocking."""
         opts = self.options
         if self.record_path is not None:
-            from wsr_gtsam.io.log import LogWriter
-
             self._writer = LogWriter(self.record_path, self.config.topics, atomic=False)
             self._writer.write_mount(self.mount)
             if self.source.window_truth is not None:
@@ -1123,10 +680,8 @@ class LiveRunner:
         if w.ready:
             self._collect_window()
 
-    def _window_problem(self) -> Any:
+    def _window_problem(self) -> WindowProblem:
         """The window graph's problem over everything received so far (copies: the worker's)."""
-        from wsr_gtsam.core.window import problem_from_estimator
-
         est = self.estimator
         if len(est.keyframes) < 2:
             raise EstimationError("live window graph: fewer than 2 keyframes")
@@ -1155,8 +710,6 @@ class LiveRunner:
                 self.sink.log_dots("window_graph", est.dots_xy[est.dot_edge >= 0])
                 self.sink.log_window("window_graph", corners, label=f"window graph ({kind})")
             if self._writer is not None:
-                from wsr_gtsam.io import ros_types as rt
-
                 # log time: the newest record written, so the log stays in order;
                 # the header stamp says which data the estimate is of
                 at = max(stamp, self._last_stamp or stamp)
@@ -1202,8 +755,6 @@ class LiveRunner:
             if shape is not None:
                 self.sink.log_window("optimized", shape.corners, label=f"window ({shape.kind})")
         if self._writer is not None:
-            from wsr_gtsam.io import ros_types as rt
-
             w = self._writer
             w.write_message(
                 PATH_TOPIC, PATH_TYPE, rt.path_msg(stamp, poses, stamps_ns=kst.tolist()), stamp
@@ -1219,8 +770,6 @@ class LiveRunner:
     # ----------------------------------------------------------------- the end
 
     def _finish(self, wall_s: float, stalls: int, longest_stall: float) -> LiveResult:
-        from wsr_gtsam.pipeline import assemble_result, solve_stages
-
         est = self.estimator
         if self._window is not None:
             self._window.close()  # lets the refresh in progress finish
@@ -1259,14 +808,7 @@ class LiveRunner:
                 to_sink=False,  # the sink gets the whole result below
             )
         if self.sink is not None:
-            truth_corners = None if run.truth is None else np.array(run.truth.corners)
-            self.sink.log_result(
-                estimate,
-                dots_by_stage=run.dots_xy(),
-                shapes_by_stage=run.shapes(),
-                truth_corners=truth_corners,
-                truth_poses=run.truth_poses,
-            )
+            log_run_result(self.sink, run)
             self.sink.flush()
         span = (
             0.0
@@ -1316,25 +858,6 @@ class LiveRunner:
             "window_first_s": first,
             "live_window": self._live_window,
         }
-
-
-# --------------------------------------------------------------------------- the CLI's call
-
-
-def write_live_result(result: LiveResult, out_dir: str | Path, *, report: bool = True) -> Path:
-    """The result folder of ``wsr optimize`` for the run, plus ``live_stats.json`` beside it."""
-    from wsr_gtsam.errors import ResultError
-    from wsr_gtsam.pipeline import write_outputs
-
-    write_outputs(result.run, out_dir, report=report)
-    path = Path(out_dir) / LIVE_STATS_FILE
-    tmp = path.with_name(f".{path.name}.part")
-    try:
-        tmp.write_text(json.dumps(result.stats_dict(), indent=2) + "\n", encoding="utf-8")
-        tmp.replace(path)
-    except OSError as exc:
-        raise ResultError(f"{path}: cannot write ({exc.strerror})") from None
-    return path
 
 
 def run_live(
