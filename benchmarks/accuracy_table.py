@@ -221,7 +221,7 @@ def table(rows: Sequence[dict[str, Any]], seeds: Sequence[int]) -> str:
         lines += [
             "",
             "What keeps a run over, measured per seed: `benchmarks/results/harsh_limit.md` "
-            '(and the module docstring of `wsr_gtsam/core/window_graph.py`, "What limits").',
+            '(and `benchmarks/results/window_graph_notes.md`, "What limits").',
         ]
     failures = [r for r in rows if r["error"]]
     if failures:

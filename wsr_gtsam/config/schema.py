@@ -1,31 +1,16 @@
-"""The one typed configuration: paper symbols as names, §6.2 as the `paper` preset.
+"""The configuration's schema: one frozen dataclass per section, paper symbols as names.
 
-Sections are frozen dataclasses. Matrices are written in TOML either as a list
-of n numbers (the diagonal) or as an n×n nested list. ``load_config`` reads a
-TOML file over a preset and validates every key; ``dump_config`` writes the
-configuration in force beside a result.
-
-The two presets:
-
-* ``paper`` — §6.2 of Nemoto et al. (2023) verbatim, the method as published.
-* ``default`` — ours (see ``default_config``): the frame-aware estimator.
+The defaults are the ``paper`` preset (§6.2 of Nemoto et al. 2023); ``presets.py``
+builds ``default`` on top. Pure data: the math modules import this and nothing
+else of ``config`` (no TOML, no files).
 """
 
 from __future__ import annotations
 
-import dataclasses
-import tomllib
-import types
-import typing
-from collections.abc import Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any, Literal, get_args, get_origin
+from typing import Literal
 
 import numpy as np
-import tomli_w
-
-from wsr_gtsam.errors import ConfigError
 
 Matrix = tuple[tuple[float, ...], ...]
 """A square matrix, row-major. Use ``as_array`` to get numpy."""
@@ -112,6 +97,16 @@ class LoopConfig:
     # a loop end must be the minimum of V over this much travel either side (0 = Algorithm 1)
     confirm_m: float = 0.0
     verify_with_frame: bool = False  # align frame dots near s and e (frame-aware)
+    # loops measured by the frame (core/window/loops.py): the dots near x_s and x_e aligned
+    frame_radius_m: float = 0.4  # path either side of a loop end whose dots are aligned
+    frame_drift_per_m: float = 0.03  # EKF relative-pose σ after a loop (and search gate) per m
+    frame_gate_m: float = 0.10  # base search gate for returns to the start (m)
+    frame_max_rms_m: float = 0.01  # reject: RMS point-to-line distance after alignment
+    frame_min_inliers: float = 0.6  # reject: fraction of dots paired within 5 cm
+    frame_cov_inflation: float = 10.0  # dots of one cloud share pose errors: σ² × this
+    # measured loops as factors in the window graph: off, the window already ties
+    # every lap together and an ICP offset from EKF-placed clouds is a few mm off
+    frame_loop_factors: bool = False
 
 
 @dataclass(frozen=True)
@@ -141,7 +136,7 @@ class AdjustConfig:
 
 @dataclass(frozen=True)
 class ScanConfig:
-    """Turning scans into frame dots (DESIGN.md, issue 4)."""
+    """Turning scans into frame dots (docs/design.md, Frame dots)."""
 
     mount_xyz: tuple[float, float, float] = (0.0, 0.0, 0.17)  # used if the log has no /tf_static
     mount_quat_xyzw: tuple[float, float, float, float] = (0.5, 0.5, 0.5, 0.5)
@@ -164,7 +159,7 @@ class ShapeConfig:
     """Window shape fit."""
 
     kind: Literal["auto", "rectangle", "polygon"] = "auto"
-    loss_scale_m: float = 0.01  # robust loss scale
+    loss_scale_m: float = 0.01  # robust loss scale of a dot's distance (shape fit and graph)
     monte_carlo_samples: int = 32  # pose draws for the σ of the paper preset's optimised stage
     max_fit_dots: int = 20000  # deterministic thinning above this (along the trajectory)
     min_edge_m: float = 0.10  # shortest straight edge a polygon may have
@@ -187,8 +182,9 @@ class WindowGraphConfig:
     calibrate_odometry: bool = False
     use_imu: bool = False
     dot_sigma_m: float = 0.005
-    loss_scale_m: float = 0.01
-    # --- below: window_graph.py (issue 5); σ of a dot = hypot(dot_sigma_m, dot_sigma_per_m·range)
+    # σ of a dot = hypot(dot_sigma_m, dot_sigma_per_m·range) (core/window/assemble.py); its
+    # Cauchy loss scale is shape.loss_scale_m at dot_sigma_m; the gyro bias prior and walk
+    # are the EKF's (ekf.gyro_bias_prior_sigma, ekf.gyro_bias_walk)
     dot_sigma_per_m: float = 0.005  # range-proportional part (RPLIDAR: ~0.5–1 % of range)
     summary: Literal["quadratic", "stacked", "per_dot"] = "quadratic"  # dot factor form
     # quadratic summaries and the odometry edge of a keyframe in one factor (speed)
@@ -220,8 +216,6 @@ class WindowGraphConfig:
     odometry_floor_rad: float = 1e-4
     gyro_noise_rad_per_sqrt_s: float = 5e-4  # heading random walk of the integrated gyro
     gyro_floor_rad: float = 2e-4  # σ floor of a keyframe edge's gyro turn
-    gyro_bias_prior_sigma: float = 0.01  # rad/s, first bias segment without stationary data
-    gyro_bias_walk: float = 1e-4  # rad/s per √s
     gyro_scale_prior_sigma: float = 0.02  # multiplier on the yaw rate, around 1
     # one gyro-bias variable per this much time: the harsh MPU's bias walks ~0.3 mrad/s
     # in 10 s: mrad of heading within a 25 s segment (harsh corners mean 4.1 → 3.2 mm)
@@ -229,17 +223,6 @@ class WindowGraphConfig:
     stage_m: float = 2.0  # batch solve over growing prefixes of this much path, doubling
     stage_max_step_m: float = 1.5  # ... adding at most this much path per stage
     systematic_sigma_m: float = 0.001  # floor (quadrature) on reported side/corner σ
-    # frame_loops.py: loops measured by aligning the dots near x_s and x_e
-    loop_radius_m: float = 0.4  # path either side of a loop end whose dots are aligned
-    loop_drift_per_m: float = 0.03  # EKF relative-pose σ after a loop (and the search gate) per m
-    loop_gate_m: float = 0.10  # base search gate for returns to the start (m)
-    loop_max_rms_m: float = 0.01  # reject: RMS point-to-line distance after alignment
-    loop_min_inliers: float = 0.6  # reject: fraction of dots paired within 5 cm
-    loop_cov_inflation: float = 10.0  # dots of one cloud share pose errors: σ² × this
-    # Measured loops as factors in the joint graph: off, the window already ties
-    # every lap together, and an ICP offset from EKF-placed local clouds is a few
-    # mm / ~10 mrad off (seed 100, 0.9×1.8 3 laps: corners 2.4 → 5.6 mm with them).
-    loop_factors: bool = False
 
 
 @dataclass(frozen=True)
@@ -267,296 +250,3 @@ class Config:
     shape: ShapeConfig = field(default_factory=ShapeConfig)
     window: WindowGraphConfig = field(default_factory=WindowGraphConfig)
     topics: TopicsConfig = field(default_factory=TopicsConfig)
-
-
-# --------------------------------------------------------------------------- presets
-
-
-def paper_config() -> Config:
-    """§6.2 of the paper, verbatim."""
-    return Config(preset="paper")
-
-
-def default_config() -> Config:
-    """Our preset: the frame-aware estimator, noise from the robot's error model.
-
-    How the core values are derived (issue 2):
-
-    * Between edges: eq. 19 on a steady-state EKF is indefinite on practically
-      every edge (it then collapses to the eigenvalue floor and the chain turns
-      rigid), so ``default`` uses an odometry error model instead: per edge of
-      length Δs (m) and turn Δφ (rad), σ_x² = σ_y² = a²·Δs + e²·|Δφ| and
-      σ_θ² = b²·Δs + c²·|Δφ|, with a = 0.01 m/√m, b = 0.01 rad/√m,
-      c = 0.02 rad/√rad, e = 0.005 m/√rad (a turn in place scrubs the wheels;
-      without e such an edge would be rigid to 0.1 mm and the problem
-      ill-conditioned). On a 3-lap run of the 0.9 × 1.8 m window (≈ 16 m,
-      ≈ 19 rad turned) that is σ_xy ≈ 4 cm and σ_θ ≈ 0.09 rad of accumulated
-      drift, the "few cm" measured on this robot's logs.
-    * Loop term: r = 0, and S allows for the true offset between the loop's
-      start and the first local minimum of V (which are not the same physical
-      place): along-track up to half a keyframe spacing (≤ 2.5 cm), plus the
-      lateral and heading repeatability of driving along the frame
-      (≈ 2 cm; ≈ 0.1 rad — the paper's own r_θ = 0.262 shows the return heading
-      can differ by degrees): S = diag(0.03², 0.03², 0.1²).
-    * Loop gate: Mahalanobis test of x_e − x_s − r against the covariance
-      propagated along the chain from s plus S (χ²(3) at 99 %), instead of the
-      fixed V_thr, which misses loops once drift exceeds ≈ 13 cm; and the
-      minimum of V must hold over ±0.2 m of travel (``confirm_m``), the scale of
-      the heading wiggle of frame following, which makes spurious minima.
-    * EKF, gyro-aided (``core/ekf.py``): ω input = the bias-corrected IMU yaw
-      rate integrated between odometry stamps, v input = the odometry's own
-      forward displacement (measured better than the command: 28.7 vs 31.2 mm
-      trajectory RMS on the bundled paper recording). Values from the
-      simulator's documented noise (``sim/presets.py``), taking the worse of
-      ``paper`` and ``harsh`` so both are covered:
-      ``Q_gyro`` = diag(q_v, q_ω) as densities: q_ω = n² with the gyro white
-      noise n = 5e-4 rad/s/√Hz; q_v = (3 mm/√m)² · 0.1 m/s ≈ 1e-6 (m/s)²·s,
-      the slip's along-track error (0.5 %, correlated 0.5 s).
-      ``R_gyro``: odometry's absolute error is a drift (≈ 0.1 m and 0.2 rad
-      over a 3-lap run) correlated over about a lap (T_c ≈ 60 s); a
-      correlated error of σ carries one independent measurement's worth per
-      T_c, so at f = 30 Hz the per-message R = σ²·f·T_c = diag(18, 18, 72).
-      The odometry pose then hardly pulls (the wheel heading, 1.4 % off per
-      turn against the gyro's 0.3 %, is the poor one).
-      Bias: prior σ 0.01 rad/s, walk 1e-4 rad/s/√s (``harsh``), read at every
-      stop as (∫gyro − odometry turn)/T. Stillness (pose held) needs 0.5 s of
-      zero command (≈ 5 motor time constants plus the velocity loop's noise
-      tail; the simulator's corner pauses of 0.3 s never settle) and odometry
-      within 0.2 mm / 1 mrad (≈ 3 encoder ticks) of its rest pose. The stop
-      reading's odometry variance: σ_q = 2e-4 rad (one tick on one wheel turns
-      2π/4096·r/b = 3.2e-4 rad, uniform, at two ends), turn-scale σ 0.03
-      and curvature σ 0.06 rad/m (``harsh``) on what it moved; stops shorter than
-      0.2 s or moving over 0.05 rad / 1 cm read nothing. Without /imu the
-      steps fall back to the command for ω with the §6.2 ``Q`` and ``R`` (a
-      ≈ 1 s smoothing of odometry: within 1 mm of the odometry's corner RMS
-      on the bundled recordings stripped of /imu; R = 1e-5·I would follow
-      odometry closer there but loses to it on the synthetic runs whose
-      commands are exact).
-
-    Frame-aware parts (issue 5, ``core/window_graph.py``):
-
-    * ``scan.min_cluster_points = 1``: at 0.9° resolution the far frame face
-      1.6 m across the window is hit by one ray per scan; dropping those leaves
-      the window's long side to the odometry scale alone (−4.6 mm on the bundled
-      paper recording, +0.1 mm with them). A lone spurious nearer return is then
-      taken for the face of that scan, which the graph's robust loss and
-      association gate reject.
-    """
-    return Config(
-        preset="default",
-        ekf=EkfConfig(yaw_rate_source="gyro", speed_source="odometry"),
-        adjust=AdjustConfig(
-            between="odometry_model",
-            r=(0.0, 0.0, 0.0),
-            S=diag(0.03**2, 0.03**2, 0.1**2),
-        ),
-        loops=LoopConfig(gate="mahalanobis", confirm_m=0.2, verify_with_frame=True),
-        scan=ScanConfig(min_cluster_points=1),
-        window=WindowGraphConfig(
-            enabled=True, calibrate_odometry=True, use_imu=True, calibrate_mount_rotation=True
-        ),
-    )
-
-
-PRESETS: dict[str, typing.Callable[[], Config]] = {"paper": paper_config, "default": default_config}
-
-
-def preset(name: str) -> Config:
-    """The named preset (``paper`` or ``default``)."""
-    try:
-        return PRESETS[name]()
-    except KeyError:
-        raise ConfigError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}") from None
-
-
-# --------------------------------------------------------------------------- validation
-
-
-def _is_matrix(hint: Any) -> bool:
-    return bool(hint == Matrix)
-
-
-def _coerce(value: Any, hint: Any, key: str) -> Any:
-    """Check ``value`` against a type hint and convert it (lists → tuples, ints → floats)."""
-    origin = get_origin(hint)
-    if _is_matrix(hint):
-        return _coerce_matrix(value, key)
-    if hint is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"{key}: expected a number, got {value!r}")
-        if not np.isfinite(value):
-            raise ConfigError(f"{key}: must be finite, got {value!r}")
-        return float(value)
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{key}: expected an integer, got {value!r}")
-        return value
-    if hint is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{key}: expected true or false, got {value!r}")
-        return value
-    if hint is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{key}: expected a string, got {value!r}")
-        return value
-    if origin is Literal:
-        if value not in get_args(hint):
-            raise ConfigError(f"{key}: expected one of {list(get_args(hint))}, got {value!r}")
-        return value
-    if origin is tuple:
-        args = get_args(hint)
-        if not isinstance(value, list | tuple):
-            raise ConfigError(f"{key}: expected a list of {len(args)}, got {value!r}")
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_coerce(v, args[0], f"{key}[{i}]") for i, v in enumerate(value))
-        if len(value) != len(args):
-            raise ConfigError(f"{key}: expected {len(args)} values, got {len(value)}")
-        return tuple(
-            _coerce(v, a, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True))
-        )
-    if origin in (typing.Union, types.UnionType):
-        for arg in get_args(hint):
-            try:
-                return _coerce(value, arg, key)
-            except ConfigError:
-                continue
-        raise ConfigError(f"{key}: {value!r} does not match {hint}")
-    raise ConfigError(f"{key}: unsupported type {hint}")  # pragma: no cover
-
-
-def _coerce_matrix(value: Any, key: str) -> Matrix:
-    if not isinstance(value, list | tuple) or not value:
-        raise ConfigError(f"{key}: expected a diagonal list or a square nested list")
-    if all(isinstance(v, int | float) and not isinstance(v, bool) for v in value):
-        rows = diag(*value)
-    else:
-        n = len(value)
-        if not all(isinstance(r, list | tuple) and len(r) == n for r in value):
-            raise ConfigError(f"{key}: expected a square {n}×{n} nested list")
-        rows = tuple(tuple(float(_coerce(v, float, key)) for v in r) for r in value)
-    arr = np.array(rows)
-    if not np.all(np.isfinite(arr)):
-        raise ConfigError(f"{key}: must be finite")
-    return rows
-
-
-_SHAPES: dict[str, int] = {"P0": 3, "Q": 2, "R": 3, "W": 3, "S": 3, "K": 3}
-_SHAPES.update(Q_gyro=2, R_gyro=3)  # gyro-aided EKF (beyond the paper)
-_COVARIANCES = {"P0", "Q", "R", "S", "K", "Q_gyro", "R_gyro"}
-
-
-def _check_matrix(name: str, key: str, m: Matrix) -> None:
-    n = _SHAPES.get(name)
-    arr = as_array(m)
-    if n is not None and arr.shape != (n, n):
-        raise ConfigError(f"{key}: expected {n}×{n} (or {n} diagonal values), got {arr.shape}")
-    if not np.allclose(arr, arr.T):
-        raise ConfigError(f"{key}: must be symmetric")
-    eig = np.linalg.eigvalsh(arr)
-    if name in _COVARIANCES and np.any(eig <= 0):
-        raise ConfigError(f"{key}: a covariance must be positive definite (eigenvalues {eig})")
-    if name == "W" and np.any(eig < 0):
-        raise ConfigError(f"{key}: weight must be positive semi-definite")
-
-
-def _build(cls: type, data: Mapping[str, Any], base: Any, prefix: str) -> Any:
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    for k in data:
-        if k not in names:
-            raise ConfigError(f"unknown key {prefix}{k!r}; known: {sorted(names)}")
-    changes: dict[str, Any] = {}
-    for f in dataclasses.fields(cls):
-        if f.name not in data:
-            continue
-        key = f"{prefix}{f.name}"
-        hint = hints[f.name]
-        value = data[f.name]
-        if dataclasses.is_dataclass(hint):
-            if not isinstance(value, Mapping):
-                raise ConfigError(f"{key}: expected a table")
-            changes[f.name] = _build(
-                typing.cast(type, hint), value, getattr(base, f.name), f"{key}."
-            )
-            continue
-        coerced = _coerce(value, hint, key)
-        if _is_matrix(hint):
-            _check_matrix(f.name, key, coerced)
-        changes[f.name] = coerced
-    return dataclasses.replace(base, **changes)
-
-
-def _validate(cfg: Config) -> None:
-    """Cross-field checks that a single value cannot express."""
-    for section in dataclasses.fields(cfg):
-        obj = getattr(cfg, section.name)
-        if not dataclasses.is_dataclass(obj):
-            continue
-        for f in dataclasses.fields(obj):
-            v = getattr(obj, f.name)
-            key = f"{section.name}.{f.name}"
-            if _is_matrix(typing.get_type_hints(type(obj))[f.name]):
-                _check_matrix(f.name, key, v)
-            elif isinstance(v, float) and not isinstance(v, bool) and v < 0:
-                raise ConfigError(f"{key}: must not be negative, got {v}")
-    lo, hi = cfg.scan.frame_band_m
-    if not lo < hi:
-        raise ConfigError(f"scan.frame_band_m: lower bound {lo} must be below upper {hi}")
-
-
-def config_from_dict(data: Mapping[str, Any], base: Config | None = None) -> Config:
-    """Build a validated Config from a nested mapping over ``base`` (or the preset it names)."""
-    if base is None:
-        name = data.get("preset", "default")
-        if not isinstance(name, str):
-            raise ConfigError(f"preset: expected a string, got {name!r}")
-        base = preset(name)
-    elif "preset" in data and data["preset"] != base.preset:
-        base = preset(str(data["preset"]))
-    cfg = _build(Config, data, base, "")
-    _validate(cfg)
-    return cfg
-
-
-def load_config(path: str | Path, base: Config | None = None) -> Config:
-    """Read a TOML file; keys absent from it keep the values of ``base`` (or its preset)."""
-    p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"{p}: no such configuration file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML ({exc})") from None
-    try:
-        return config_from_dict(data, base)
-    except ConfigError as exc:
-        raise ConfigError(f"{p}: {exc}") from None
-
-
-def config_to_dict(cfg: Config) -> dict[str, Any]:
-    """Nested plain dict (lists, not tuples) of a Config, as TOML writes it."""
-
-    def plain(v: Any) -> Any:
-        if isinstance(v, tuple) and v and isinstance(v[0], tuple):
-            arr = np.array(v)
-            if np.array_equal(arr, np.diag(np.diag(arr))):
-                return [float(x) for x in np.diag(arr)]  # a diagonal matrix as its diagonal
-        if isinstance(v, tuple):
-            return [plain(x) for x in v]
-        return v
-
-    out: dict[str, Any] = {}
-    for f in dataclasses.fields(cfg):
-        v = getattr(cfg, f.name)
-        if dataclasses.is_dataclass(v):
-            out[f.name] = {g.name: plain(getattr(v, g.name)) for g in dataclasses.fields(v)}
-        else:
-            out[f.name] = plain(v)
-    return out
-
-
-def dump_config(cfg: Config, path: str | Path) -> Path:
-    """Write the configuration in force as TOML (loadable by ``load_config``)."""
-    p = Path(path)
-    p.write_text(tomli_w.dumps(config_to_dict(cfg)), encoding="utf-8")
-    return p

@@ -81,7 +81,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from wsr_gtsam.config import EkfConfig, as_array
+from wsr_gtsam.config.schema import EkfConfig, as_array
 from wsr_gtsam.core.model import jacobian_A, jacobian_B, unicycle_step, wrap
 from wsr_gtsam.errors import InputError
 

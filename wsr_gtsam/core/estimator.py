@@ -40,7 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from wsr_gtsam.config import Config, as_array
+from wsr_gtsam.config.schema import Config, as_array
 from wsr_gtsam.core.buffers import Rows
 from wsr_gtsam.core.ekf import Ekf
 from wsr_gtsam.core.estimate import Estimate

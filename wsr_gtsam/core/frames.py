@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from wsr_gtsam.config import ScanConfig
+from wsr_gtsam.config.schema import ScanConfig
 from wsr_gtsam.core.buffers import Rows
 from wsr_gtsam.core.dots import FrameDots, anchor_dots, place
 from wsr_gtsam.core.scan import (

@@ -29,7 +29,7 @@ import gtsam
 import numpy as np
 import numpy.typing as npt
 
-from wsr_gtsam.config import AdjustConfig
+from wsr_gtsam.config.schema import AdjustConfig
 from wsr_gtsam.core.model import compose_jacobians, relative_pose, rot, world_difference, wrap
 
 FloatArray = npt.NDArray[np.float64]

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from wsr_gtsam.config import KeyframeConfig
+from wsr_gtsam.config.schema import KeyframeConfig
 from wsr_gtsam.core.geometry import wrap
 from wsr_gtsam.types import FloatArray
 

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from wsr_gtsam.config import AdjustConfig, LoopConfig, as_array
+from wsr_gtsam.config.schema import AdjustConfig, LoopConfig, as_array
 from wsr_gtsam.core.estimate import Loop, LoopCandidate
 from wsr_gtsam.core.graph import loop_error
 from wsr_gtsam.core.model import compose_jacobians, world_difference

@@ -22,7 +22,7 @@ from functools import lru_cache
 import numpy as np
 import numpy.typing as npt
 
-from wsr_gtsam.config import ScanConfig
+from wsr_gtsam.config.schema import ScanConfig
 from wsr_gtsam.errors import EstimationError, InputError
 from wsr_gtsam.records import Mount, Scan
 

@@ -55,7 +55,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from wsr_gtsam.config import ShapeConfig
+from wsr_gtsam.config.schema import ShapeConfig
 from wsr_gtsam.core.dots import FrameDots, place
 from wsr_gtsam.errors import EstimationError, InputError
 

@@ -18,7 +18,7 @@ import gtsam
 import numpy as np
 import numpy.typing as npt
 
-from wsr_gtsam.config import Config, as_array
+from wsr_gtsam.config.schema import Config, as_array
 from wsr_gtsam.core.geometry import wrap_angle
 from wsr_gtsam.core.window.factors import (
     Summary,
@@ -64,10 +64,9 @@ def irls_weights(
 ) -> FloatArray:
     """Cauchy IRLS weight of each dot at its signed ``residual`` (m); 0 when not associated.
 
-    The loss scale grows with the dot's σ (``loss_scale_m`` at ``dot_sigma_m``).
+    The loss scale grows with the dot's σ (``shape.loss_scale_m`` at ``window.dot_sigma_m``).
     """
-    wc = config.window
-    scale = wc.loss_scale_m * sigma / wc.dot_sigma_m
+    scale = config.shape.loss_scale_m * sigma / config.window.dot_sigma_m
     return np.where(associated, 1.0 / (1.0 + (np.nan_to_num(residual) / scale) ** 2), 0.0)
 
 
@@ -329,12 +328,13 @@ def fixed_factors(
     )
     n_seg = int(gyro.segment[: max(n - 1, 1)].max()) + 1 if gyro is not None else 0
     if gyro is not None:
+        bias_sigma = config.ekf.gyro_bias_prior_sigma
         g.add(
             gtsam.PriorFactorVector(
-                B(0), np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, wc.gyro_bias_prior_sigma)
+                B(0), np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, bias_sigma)
             )
         )
-        walk = wc.gyro_bias_walk * np.sqrt(wc.bias_segment_s)
+        walk = config.ekf.gyro_bias_walk * np.sqrt(wc.bias_segment_s)
         for i in range(n_seg - 1):
             g.add(
                 gtsam.BetweenFactorVector(
@@ -441,7 +441,7 @@ def add_window_factors(
     else:
         add_dot_factors(
             graph, model, dots, edge_of, info, wc.summary, rng_sigma,
-            wc.loss_scale_m / wc.dot_sigma_m, wc.calibrate_mount, rotation,
+            config.shape.loss_scale_m / wc.dot_sigma_m, wc.calibrate_mount, rotation,
         )  # fmt: skip
 
 

@@ -23,7 +23,7 @@ import gtsam
 import numpy as np
 import numpy.typing as npt
 
-from wsr_gtsam.config import Config
+from wsr_gtsam.config.schema import Config
 from wsr_gtsam.core.estimate import Estimate
 from wsr_gtsam.core.estimator import Estimator
 from wsr_gtsam.core.frames import FrameTracker
@@ -566,7 +566,7 @@ def solve_for_estimator(
     loops: list[LoopMeasurement] = []
     if config.loops.verify_with_frame:
         loops = measure_loops(problem, estimate.loops, config)
-        if config.window.loop_factors:
+        if config.loops.frame_loop_factors:
             problem = dataclasses.replace(problem, loops=tuple(loops))
     result = solve_window_graph(problem, config)
     result.loops = loops

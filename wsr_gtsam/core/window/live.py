@@ -45,7 +45,7 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from wsr_gtsam.config import Config
+from wsr_gtsam.config.schema import Config
 from wsr_gtsam.core.geometry import compose_points
 from wsr_gtsam.core.metrics import counter_clockwise
 from wsr_gtsam.core.shape import WindowShape

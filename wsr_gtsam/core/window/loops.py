@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from wsr_gtsam.config import Config
+from wsr_gtsam.config.schema import Config
 from wsr_gtsam.core.estimate import Loop
 from wsr_gtsam.core.geometry import compose_points, relative_pose, to_local, wrap_angle
 from wsr_gtsam.core.window.problem import LoopMeasurement, WindowProblem
@@ -147,29 +147,29 @@ def local_cloud(problem: WindowProblem, k: int, radius_m: float) -> FloatArray:
 
 def measure_loop(problem: WindowProblem, s: int, e: int, config: Config) -> LoopMeasurement | None:
     """Measure candidate (s, e) by aligning its dots; None if they do not align."""
-    wc = config.window
+    wc, lc = config.window, config.loops
     poses = np.asarray(problem.key_poses, dtype=float)
-    ref = local_cloud(problem, s, wc.loop_radius_m)
-    mov = local_cloud(problem, e, wc.loop_radius_m)
+    ref = local_cloud(problem, s, lc.frame_radius_m)
+    mov = local_cloud(problem, e, lc.frame_radius_m)
     init = relative_pose(poses[s], poses[e])
     # the EKF's relative pose after a whole loop is only as good as its drift
     path = float(np.sum(np.linalg.norm(np.diff(poses[s : e + 1, :2], axis=0), axis=1)))
-    sig_xy = 0.02 + wc.loop_drift_per_m * path
-    sig_th = 0.02 + wc.loop_drift_per_m * path
+    sig_xy = 0.02 + lc.frame_drift_per_m * path
+    sig_th = 0.02 + lc.frame_drift_per_m * path
     prior = np.diag([sig_xy**2, sig_xy**2, sig_th**2])
     try:
         a = align(ref, mov, init, sigma_m=wc.dot_sigma_m, prior_cov=prior)
     except EstimationError as exc:
         log.info("loop (%d, %d) rejected: %s", s, e, exc)
         return None
-    if a.rms_m > wc.loop_max_rms_m or a.inlier_fraction < wc.loop_min_inliers:
+    if a.rms_m > lc.frame_max_rms_m or a.inlier_fraction < lc.frame_min_inliers:
         log.info(
             "loop (%d, %d) rejected: rms %.4f m, %.0f %% paired",
             s, e, a.rms_m, 100 * a.inlier_fraction,
         )  # fmt: skip
         return None
     # dots within one cloud share the local pose errors: inflate the pure-noise covariance
-    cov = a.covariance * wc.loop_cov_inflation + np.diag([1e-6, 1e-6, 1e-6])
+    cov = a.covariance * lc.frame_cov_inflation + np.diag([1e-6, 1e-6, 1e-6])
     return LoopMeasurement(s, e, (float(a.pose[0]), float(a.pose[1]), float(a.pose[2])), cov)
 
 
@@ -193,10 +193,10 @@ def find_loop_candidates(problem: WindowProblem, config: Config) -> list[tuple[i
 
     Like Algorithm 1 (after ``d_thr``, the first local minimum of the distance to
     ``x_s``, then the next loop starts), but the threshold is
-    ``loop_gate_m + loop_drift_per_m·path`` on ``√V`` (W of §6.2 scaled to
+    ``frame_gate_m + frame_drift_per_m·path`` on ``√V`` (W of §6.2 scaled to
     metres), so a single big lap with a large drift still closes.
     """
-    wc, lc = config.window, config.loops
+    lc = config.loops
     poses = np.asarray(problem.key_poses, dtype=float)
     step = np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1)
     cum = np.concatenate([[0.0], np.cumsum(step)])
@@ -209,7 +209,7 @@ def find_loop_candidates(problem: WindowProblem, config: Config) -> list[tuple[i
             # V of eq. 15 with the paper's W ratio (3, 3, 0.5), as a distance in m
             d = poses[t - 2 : t + 1] - poses[s]
             V = np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2 + wrap_angle(d[:, 2]) ** 2 / 6.0)
-            gate = wc.loop_gate_m + wc.loop_drift_per_m * path
+            gate = lc.frame_gate_m + lc.frame_drift_per_m * path
             if V[1] < V[0] and V[1] < V[2] and V[1] < gate:
                 out.append((s, t - 1))
                 s = t

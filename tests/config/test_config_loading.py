@@ -1,4 +1,4 @@
-"""Configuration: presets, TOML round trip, validation errors that name the key."""
+"""Configuration from TOML: round trip, validation errors that name the key, moved keys."""
 
 from __future__ import annotations
 
@@ -15,30 +15,8 @@ from wsr_gtsam.config import (
     dump_config,
     load_config,
     paper_config,
-    preset,
 )
 from wsr_gtsam.errors import ConfigError, WsrError
-
-
-def test_paper_preset_is_section_6_2_verbatim() -> None:
-    cfg = paper_config()
-    np.testing.assert_array_equal(as_array(cfg.ekf.P0), np.diag([1e-3] * 3))
-    np.testing.assert_array_equal(as_array(cfg.ekf.Q), np.diag([1e-3] * 2))
-    np.testing.assert_array_equal(as_array(cfg.ekf.R), np.diag([1e-3] * 3))
-    assert cfg.loops.d_thr == 1.0
-    assert cfg.loops.V_thr == 0.05
-    np.testing.assert_array_equal(as_array(cfg.loops.W), np.diag([3.0, 3.0, 0.5]))
-    assert cfg.adjust.r == (0.0, 0.0, 0.262)
-    np.testing.assert_array_equal(as_array(cfg.adjust.S), np.diag([10.0] * 3))
-    np.testing.assert_array_equal(as_array(cfg.adjust.K), np.diag([1e-6] * 3))
-    assert cfg.loops.gate == "fixed"
-    assert not cfg.window.enabled
-
-
-def test_default_preset_differs_from_paper() -> None:
-    assert default_config() != paper_config()
-    assert default_config().preset == "default"
-    assert preset("default") == default_config()
 
 
 @pytest.mark.parametrize("make", [paper_config, default_config])
@@ -98,3 +76,14 @@ def test_file_errors_name_the_file(tmp_path: Path) -> None:
     bad.write_text("[ekf]\nQ = [1.0]\n")
     with pytest.raises(ConfigError, match=r"bad\.toml: ekf\.Q"):
         load_config(bad)
+
+
+def test_a_moved_key_loads_at_its_new_place_and_a_clash_is_an_error() -> None:
+    cfg = config_from_dict({"preset": "default", "window": {"loop_factors": True}})
+    assert cfg.loops.frame_loop_factors is True
+    cfg = config_from_dict({"preset": "default", "window": {"gyro_bias_walk": 2e-4}})
+    assert cfg.ekf.gyro_bias_walk == 2e-4
+    same = {"window": {"loss_scale_m": 0.02}, "shape": {"loss_scale_m": 0.02}}
+    assert config_from_dict(same).shape.loss_scale_m == 0.02
+    with pytest.raises(ConfigError, match=r"window.loss_scale_m is now shape.loss_scale_m"):
+        config_from_dict({"window": {"loss_scale_m": 0.02}, "shape": {"loss_scale_m": 0.03}})
