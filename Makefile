@@ -28,9 +28,10 @@ recordings: setup
 	$(BIN)/python -m wsr_gtsam.sim.recordings
 
 lint: setup
-	$(BIN)/ruff format --check wsr_gtsam drivers tests benchmarks
-	$(BIN)/ruff check wsr_gtsam drivers tests benchmarks
+	$(BIN)/ruff format --check wsr_gtsam drivers tests benchmarks tools
+	$(BIN)/ruff check wsr_gtsam drivers tests benchmarks tools
 	$(BIN)/mypy
+	$(BIN)/python tools/check_imports.py wsr_gtsam drivers
 
 clean:
 	rm -rf $(VENV) results .pytest_cache .mypy_cache .ruff_cache build *.egg-info
