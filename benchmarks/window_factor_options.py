@@ -1,13 +1,12 @@
-"""Speed of the window-graph formulation options (issue 5, "Speed").
+"""Speed of the window-graph factor layouts.
 
 On the bundled paper recording (0.9 × 1.8 m, three laps), the same joint problem
-solved with each form of the face-dot factors:
+solved with each layout of the face-dot factors (the "stacked" and "per_dot"
+forms measured in ``benchmarks/results/window_factor_options.md`` were removed
+from the code; the exact quadratic summary is the one kept):
 
 * ``quadratic`` — one 3-row CustomFactor per (keyframe, edge): the exact
   quadratic summary ``zᵀMz`` of its dots, Cauchy IRLS weights per dot;
-* ``stacked`` — one CustomFactor per (keyframe, edge) with one row per dot
-  (same cost, m rows instead of 3);
-* ``per_dot`` — one CustomFactor per dot under GTSAM's own Cauchy loss;
 * ``quadratic, grouped`` — the quadratic summaries and the odometry edges of
   ``window.factor_block_keyframes`` consecutive keyframes in one vectorised
   CustomFactor (``window.group_by_keyframe``; 16, the default, and other block
@@ -68,7 +67,6 @@ def wg_default_mount():  # type: ignore[no-untyped-def]
 def time_solve(
     prob: wg.WindowProblem,
     truth: np.ndarray,
-    summary: str,
     repeats: int,
     grouped: bool = False,
     block: int = 1,
@@ -76,7 +74,6 @@ def time_solve(
     cfg = default_config()
     wc = dataclasses.replace(
         cfg.window,
-        summary=summary,  # type: ignore[arg-type]
         group_by_keyframe=grouped,
         factor_block_keyframes=block,
     )
@@ -90,7 +87,7 @@ def time_solve(
     assert res is not None
     sides, rms = corner_errors(res.shape, truth)
     return {
-        "summary": summary + (f", grouped, {block} keyframes per factor" if grouped else ""),
+        "summary": "quadratic" + (f", grouped, {block} keyframes per factor" if grouped else ""),
         "time_s": best,
         "factors": int(res.stats["factors"]),
         "iterations": int(res.stats["iterations"]),
@@ -106,7 +103,7 @@ def time_linearize(n: int = 2000) -> tuple[float, float]:
     v.insert(wm.X(1), gtsam.Pose2(0.15, 0.2, 0.3))
     v.insert(wm.KEY_W, gtsam.Pose2(0.0, 0.5, 0.01))
     v.insert(wm.KEY_S, np.array([0.9, 1.8]))
-    rows = wf.summary_rows(np.random.default_rng(0).normal(size=(20, 2)), np.ones(20), "quadratic")
+    rows = wf.summary_rows(np.random.default_rng(0).normal(size=(20, 2)), np.ones(20))
     cf = wf.dot_summary_factor(wm.RectangleModel(), wm.X(0), 1, rows)
     bf = gtsam.BetweenFactorPose2(
         wm.X(0), wm.X(1), gtsam.Pose2(0.05, 0, 0), gtsam.noiseModel.Isotropic.Sigma(3, 0.01)
@@ -162,12 +159,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     prob, truth = load_problem()
     default_block = default_config().window.factor_block_keyframes
     blocks = [default_block] + [b for b in (1, 4, 8, 32) if b != default_block]
-    rows = [time_solve(prob, truth, "quadratic", a.repeats, True, b) for b in blocks]
-    rows += [time_solve(prob, truth, s, a.repeats) for s in ("quadratic", "stacked", "per_dot")]
+    rows = [time_solve(prob, truth, a.repeats, True, b) for b in blocks]
+    rows += [time_solve(prob, truth, a.repeats)]
     cf_us, bf_us = time_linearize()
     live_s, live_k = time_live_refresh(prob)
     lines = [
-        "# Window-graph formulation options (issue 5)",
+        "# Window-graph factor layouts",
         "",
         f"Bundled `paper_900x1800.mcap`: {len(prob.key_stamps_ns)} keyframes, "
         f"{len(prob.dots)} face dots. Best of {a.repeats} runs of the whole batch solve "

@@ -32,7 +32,6 @@ import struct
 import termios
 import threading
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -296,11 +295,6 @@ class Lidar:
             while True:
                 out.append(self._events.get_nowait())
         return out
-
-    def iter_scans(self, timeout: float = 1.0) -> Iterator[Scan]:
-        """Scans as they come; ends when none arrived for ``timeout`` s."""
-        while (scan := self.get(timeout)) is not None:
-            yield scan
 
     # ------------------------------------------------------------------ connection
     def _connect(self) -> None:

@@ -87,3 +87,9 @@ def test_a_moved_key_loads_at_its_new_place_and_a_clash_is_an_error() -> None:
     assert config_from_dict(same).shape.loss_scale_m == 0.02
     with pytest.raises(ConfigError, match=r"window.loss_scale_m is now shape.loss_scale_m"):
         config_from_dict({"window": {"loss_scale_m": 0.02}, "shape": {"loss_scale_m": 0.03}})
+
+
+def test_a_removed_key_loads_only_with_the_value_the_code_still_has() -> None:
+    assert config_from_dict({"window": {"summary": "quadratic"}}).window.group_by_keyframe
+    with pytest.raises(ConfigError, match="window.summary was removed"):
+        config_from_dict({"window": {"summary": "per_dot"}})

@@ -176,9 +176,17 @@ MOVED: dict[tuple[str, str], tuple[str, str]] = {
 }
 
 
+# Keys that were removed, and the one value that means what the code now does.
+REMOVED: dict[tuple[str, str], object] = {("window", "summary"): "quadratic"}
+
+
 def _moved(data: Mapping[str, Any]) -> dict[str, Any]:
     """``data`` with moved keys at their new place; a clash of old and new values is an error."""
     out = {k: dict(v) if isinstance(v, Mapping) else v for k, v in data.items()}
+    for (sec, key), kept in REMOVED.items():
+        table = out.get(sec)
+        if isinstance(table, dict) and key in table and table.pop(key) != kept:
+            raise ConfigError(f"{sec}.{key} was removed: only {kept!r} remains")
     for (sec, key), (new_sec, new_key) in MOVED.items():
         old = out.get(sec)
         if not isinstance(old, dict) or key not in old:

@@ -186,7 +186,6 @@ class WindowGraphConfig:
     # Cauchy loss scale is shape.loss_scale_m at dot_sigma_m; the gyro bias prior and walk
     # are the EKF's (ekf.gyro_bias_prior_sigma, ekf.gyro_bias_walk)
     dot_sigma_per_m: float = 0.005  # range-proportional part (RPLIDAR: ~0.5–1 % of range)
-    summary: Literal["quadratic", "stacked", "per_dot"] = "quadratic"  # dot factor form
     # quadratic summaries and the odometry edge of a keyframe in one factor (speed)
     group_by_keyframe: bool = True
     # ... and this many consecutive keyframes in one vectorised factor (speed; 1: per keyframe)

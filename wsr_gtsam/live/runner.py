@@ -205,9 +205,6 @@ class _Handoff:
     def empty(self) -> bool:
         return not self._buf
 
-    def qsize(self) -> int:
-        return len(self._buf)
-
 
 class _WindowWorker:
     """Runs :class:`LiveWindowGraph` refreshes, on its own thread or inline (``threaded=False``).

@@ -92,20 +92,6 @@ def test_uncertainty_is_reported(lap: Synth, solved: wb.WindowGraphResult) -> No
     assert np.all(np.linalg.eigvalsh(solved.covariances) > 0)
 
 
-@pytest.mark.parametrize("summary", ["stacked", "per_dot"])
-def test_summary_forms_agree(lap: Synth, solved: wb.WindowGraphResult, summary: str) -> None:
-    import dataclasses
-
-    cfg = default_config()
-    cfg = dataclasses.replace(cfg, window=dataclasses.replace(cfg.window, summary=summary))
-    init = _rot_corners(lap.corners, 0.03, (0.02, -0.01))
-    other = wb.solve_window_graph(
-        problem_of(lap), cfg, initial_kind="rectangle", initial_corners=init
-    )
-    # same cost (stacked) or same robust loss (per-dot): the windows agree to well under 1 mm
-    assert np.max(np.abs(other.shape.corners - solved.shape.corners)) < 1e-3
-
-
 def test_polygon_model_on_the_same_data(lap: Synth) -> None:
     init = _rot_corners(lap.corners, 0.02, (0.01, 0.01))
     res = wb.solve_window_graph(

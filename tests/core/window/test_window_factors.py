@@ -74,7 +74,7 @@ def test_rectangle_dot_factor_jacobians(pose: tuple, wpose: tuple, j: int) -> No
     v.insert(wm.KEY_W, gtsam.Pose2(*wpose))
     v.insert(wm.KEY_S, np.array([1.8, 0.9]))
     rows = wf.summary_rows(
-        np.array([[0.0, 0.3], [0.05, 0.31], [0.02, -0.8], [0.1, 0.2]]), np.ones(4), "quadratic"
+        np.array([[0.0, 0.3], [0.05, 0.31], [0.02, -0.8], [0.1, 0.2]]), np.ones(4)
     )
     f = wf.dot_summary_factor(wm.RectangleModel(), wm.X(0), j, rows)
     for a, n in zip(_analytic_jacobians(f, v), _numeric_jacobians(f, v), strict=True):
@@ -90,7 +90,7 @@ def test_polygon_dot_factor_jacobians(pose: tuple, line: tuple) -> None:
     v = gtsam.Values()
     v.insert(wm.X(0), gtsam.Pose2(*pose))
     v.insert(wm.L(0), np.array(line))
-    rows = wf.summary_rows(np.array([[0.0, 0.3], [0.05, 0.31]]), np.ones(2), "quadratic")
+    rows = wf.summary_rows(np.array([[0.0, 0.3], [0.05, 0.31]]), np.ones(2))
     f = wf.dot_summary_factor(wm.PolygonModel(3), wm.X(0), 0, rows)
     for a, n in zip(_analytic_jacobians(f, v), _numeric_jacobians(f, v), strict=True):
         np.testing.assert_allclose(a, n, atol=1e-5)
@@ -128,7 +128,7 @@ def test_quadratic_summary_equals_sum_of_squares() -> None:
     rng = np.random.default_rng(3)
     o = rng.normal(size=(7, 2))
     info = rng.uniform(0.5, 2.0, 7)
-    rows = wf.summary_rows(o, info, "quadratic")
+    rows = wf.summary_rows(o, info)
     assert rows.shape == (3, 3)
     for _ in range(5):
         z = rng.normal(size=3)
@@ -172,7 +172,7 @@ def test_block_factor_is_odometry_plus_dot_factors(
     lat = np.hstack(cols) if cols else None
 
     def dot_terms(js: tuple[int, ...]) -> list[tuple[int, np.ndarray]]:
-        return [(j, wf.summary_rows(off + 0.01 * j, np.full(4, 1e4), "quadratic", lat)) for j in js]
+        return [(j, wf.summary_rows(off + 0.01 * j, np.full(4, 1e4), lat)) for j in js]
 
     items = [
         (0, (edges[0], sig, gys[0]), dot_terms((0, 2))),

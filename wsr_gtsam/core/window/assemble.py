@@ -21,7 +21,6 @@ import numpy.typing as npt
 from wsr_gtsam.config.schema import Config, as_array
 from wsr_gtsam.core.geometry import wrap_angle
 from wsr_gtsam.core.window.factors import (
-    Summary,
     block_factor,
     dot_summary_factor,
     odometry_factor,
@@ -71,9 +70,9 @@ def irls_weights(
 
 
 def grouped_factors(config: Config) -> bool:
-    """Odometry and dots in block factors, unless another dot form or a robust odometry loss."""
+    """Odometry and dots in block factors (``group_by_keyframe``) unless the odometry is robust."""
     wc = config.window
-    return wc.summary == "quadratic" and wc.group_by_keyframe and wc.odometry_huber_k <= 0
+    return wc.group_by_keyframe and wc.odometry_huber_k <= 0
 
 
 def lm_params(max_iterations: int, relative_tol: float) -> gtsam.LevenbergMarquardtParams:
@@ -366,50 +365,48 @@ def fixed_factors(
     return g
 
 
+def dot_summaries(
+    dots: AnchoredDots,
+    edge_of: IntArray,
+    info: FloatArray,
+    mount: bool,
+    rotation: bool,
+    use: BoolArray,
+) -> list[tuple[int, int, FloatArray]]:
+    """(keyframe, edge, rows) of every (keyframe, edge) pair among the associated dots ``use``.
+
+    ``info``: each dot's information (IRLS weight / σ², 1/m²); the rows are its
+    exact quadratic summary (``summary_rows``), with the mount columns.
+    """
+    ok = np.flatnonzero((edge_of >= 0) & (info > 0) & use)
+    extra = dots.mount_columns(mount, rotation) if (mount or rotation) else None
+    order = np.lexsort((edge_of[ok], dots.key[ok]))
+    idx = ok[order]
+    kk, ee = dots.key[idx], edge_of[idx]
+    bounds = np.flatnonzero((np.diff(kk) != 0) | (np.diff(ee) != 0)) + 1
+    out: list[tuple[int, int, FloatArray]] = []
+    for grp in np.split(idx, bounds):
+        if len(grp) == 0:
+            continue
+        lat = extra[grp] if extra is not None else None
+        rows = summary_rows(dots.offset[grp], info[grp], lat)
+        out.append((int(dots.key[grp[0]]), int(edge_of[grp[0]]), rows))
+    return out
+
+
 def add_dot_factors(
     graph: gtsam.NonlinearFactorGraph,
     model: WindowModel,
     dots: AnchoredDots,
     edge_of: IntArray,
     info: FloatArray,
-    summary: Summary,
-    sigma: FloatArray,
-    k_white: float,
     mount: bool = False,
     rotation: bool = False,
 ) -> None:
-    """Dot factors per (keyframe, edge) summary, or one robust factor per dot (benchmark)."""
-    ok = np.flatnonzero((edge_of >= 0) & (info > 0))
-    extra = dots.mount_columns(mount, rotation) if (mount or rotation) else None
-    if summary == "per_dot":
-        # one factor per dot; GTSAM applies the Cauchy loss itself (no IRLS weights)
-        for i in ok:
-            cols = [extra[i]] if extra is not None else []
-            rows = np.hstack([[1.0], dots.offset[i], *cols])[None, :]
-            base = gtsam.noiseModel.Isotropic.Sigma(1, float(sigma[i]))
-            robust = gtsam.noiseModel.Robust.Create(
-                gtsam.noiseModel.mEstimator.Cauchy(k_white), base
-            )
-            graph.add(
-                dot_summary_factor(
-                    model, X(int(dots.key[i])), int(edge_of[i]), rows, robust, mount, rotation
-                )
-            )
-        return
-    order = np.lexsort((edge_of[ok], dots.key[ok]))
-    idx = ok[order]
-    kk, ee = dots.key[idx], edge_of[idx]
-    bounds = np.flatnonzero((np.diff(kk) != 0) | (np.diff(ee) != 0)) + 1
-    for grp in np.split(idx, bounds):
-        if len(grp) == 0:
-            continue
-        lat = extra[grp] if extra is not None else None
-        rows = summary_rows(dots.offset[grp], info[grp], summary, lat)
-        graph.add(
-            dot_summary_factor(
-                model, X(int(dots.key[grp[0]])), int(edge_of[grp[0]]), rows, None, mount, rotation
-            )
-        )
+    """One dot-summary factor per (keyframe, edge) pair (the odometry in its own factors)."""
+    use = np.ones(len(dots), dtype=bool)
+    for k, j, rows in dot_summaries(dots, edge_of, info, mount, rotation, use):
+        graph.add(dot_summary_factor(model, X(k), j, rows, None, mount, rotation))
 
 
 def add_window_factors(
@@ -439,10 +436,7 @@ def add_window_factors(
             k0=k0, block=wc.factor_block_keyframes,
         )  # fmt: skip
     else:
-        add_dot_factors(
-            graph, model, dots, edge_of, info, wc.summary, rng_sigma,
-            config.shape.loss_scale_m / wc.dot_sigma_m, wc.calibrate_mount, rotation,
-        )  # fmt: skip
+        add_dot_factors(graph, model, dots, edge_of, info, wc.calibrate_mount, rotation)
 
 
 def add_keyframe_factors(
@@ -464,19 +458,10 @@ def add_keyframe_factors(
     window). Blocks end at multiples of ``block`` keyframes (absolute indices),
     so a sliding window that cuts at such a multiple never splits a factor.
     """
-    ok = np.flatnonzero((edge_of >= 0) & (info > 0) & (dots.key >= k0) & (dots.key < n))
-    extra = dots.mount_columns(mount, rotation) if (mount or rotation) else None
-    order = np.lexsort((edge_of[ok], dots.key[ok]))
-    idx = ok[order]
-    kk, ee = dots.key[idx], edge_of[idx]
-    bounds = np.flatnonzero((np.diff(kk) != 0) | (np.diff(ee) != 0)) + 1
+    use = (dots.key >= k0) & (dots.key < n)
     terms: dict[int, list[tuple[int, FloatArray]]] = {}
-    for grp in np.split(idx, bounds):
-        if len(grp) == 0:
-            continue
-        lat = extra[grp] if extra is not None else None
-        rows = summary_rows(dots.offset[grp], info[grp], "quadratic", lat)
-        terms.setdefault(int(dots.key[grp[0]]), []).append((int(edge_of[grp[0]]), rows))
+    for k, j, rows in dot_summaries(dots, edge_of, info, mount, rotation, use):
+        terms.setdefault(k, []).append((j, rows))
     block = max(int(block), 1)
     a = k0
     while a < n:

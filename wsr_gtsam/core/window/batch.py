@@ -354,7 +354,6 @@ def _result(
             "factors": int(graph.size()),
             "final_error": float(graph.error(values)),
             "kind": model.kind,
-            "summary": wc.summary,
             "loops": len(run.problem.loops),
         },
     )

@@ -25,7 +25,6 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import partial
-from typing import Literal
 
 import gtsam
 import numpy as np
@@ -50,7 +49,6 @@ from wsr_gtsam.core.window.model import (
 from wsr_gtsam.core.window.problem import OdometryEdge, OdometryTerm
 from wsr_gtsam.types import FloatArray, IntArray
 
-Summary = Literal["quadratic", "stacked", "per_dot"]
 Jacobians = list[FloatArray] | None  # what GTSAM passes: None when it wants no Jacobians
 
 
@@ -143,15 +141,16 @@ def dot_summary_factor(
 
 
 def summary_rows(
-    offsets: FloatArray,
-    info: FloatArray,
-    summary: Summary,
-    lateral: FloatArray | None = None,
+    offsets: FloatArray, info: FloatArray, lateral: FloatArray | None = None
 ) -> FloatArray:
-    """Rows R with ‖R ζ‖² = Σ info_i (a_i·ζ)², a_i = (1, o_i[, e_i]) (exact, any form)."""
+    """Rows R with ‖R ζ‖² = Σ info_i (a_i·ζ)², a_i = (1, o_i[, e_i]): exact, at most 3 + 2Q rows.
+
+    The moment matrix ``M = Σ info_i a_i a_iᵀ`` factored as ``RᵀR`` (eigen
+    decomposition); with no more dots than columns, the dots' own rows.
+    """
     cols = [np.ones((len(offsets), 1)), offsets] + ([lateral] if lateral is not None else [])
     A = np.hstack(cols)
-    if summary == "stacked" or len(offsets) <= A.shape[1]:
+    if len(offsets) <= A.shape[1]:
         return np.sqrt(info)[:, None] * A
     M = (A * info[:, None]).T @ A
     lam, V = np.linalg.eigh(M)
