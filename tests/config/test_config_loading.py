@@ -91,5 +91,5 @@ def test_a_moved_key_loads_at_its_new_place_and_a_clash_is_an_error() -> None:
 
 def test_a_removed_key_loads_only_with_the_value_the_code_still_has() -> None:
     assert config_from_dict({"window": {"summary": "quadratic"}}).window.group_by_keyframe
-    with pytest.raises(ConfigError, match="window.summary was removed"):
+    with pytest.raises(ConfigError, match=r"window\.summary was removed"):
         config_from_dict({"window": {"summary": "per_dot"}})
