@@ -43,9 +43,8 @@ Gyro-aided steps (beyond the paper; ``ekf.yaw_rate_source = "gyro"``, the
   ``still_tolerance_*`` (a few encoder ticks) of where it came to rest. A log
   starts at rest. The settling matters: after a zero command the wheels'
   velocity loop keeps the body turning by a few mrad/s for a few tenths of a
-  second, under one encoder tick per odometry interval; taken for stillness,
-  that wiggle went into the bias (≈ 1 mrad/s off after a few corners on the
-  simulator's ``paper`` runs, and the EKF stage lost to odometry).
+  second, under one encoder tick per odometry interval, which taken for
+  stillness would go into the bias.
 * Gyro bias: a scalar Kalman filter (prior ``gyro_bias_prior_sigma``, random
   walk ``gyro_bias_walk``) read at every *stop*, a stretch of zero command of
   at least ``stop_min_s``, settled or not (one reading per stop, or per
