@@ -438,7 +438,7 @@ def test_window_refresh_thread_gives_the_in_loop_answer() -> None:
     """Seed, then a warm refresh on a grown prefix, on the worker thread and inline: the same."""
     from wsr_gtsam.core.window import LiveWindowGraph, problem_from_estimator, solve_window_graph
     from wsr_gtsam.io.log import LogReader
-    from wsr_gtsam.live.runner import _WindowWorker
+    from wsr_gtsam.live.threads import WindowWorker
     from wsr_gtsam.pipeline import mount_from
 
     cfg = preset("default")
@@ -455,8 +455,8 @@ def test_window_refresh_thread_gives_the_in_loop_answer() -> None:
                 problems.append(problem_from_estimator(est, tracker.faces, sensor))
             if len(problems) == 2:
                 break
-    inline = _WindowWorker(LiveWindowGraph(cfg), threaded=False)
-    threaded = _WindowWorker(LiveWindowGraph(cfg), threaded=True)
+    inline = WindowWorker(LiveWindowGraph(cfg), threaded=False)
+    threaded = WindowWorker(LiveWindowGraph(cfg), threaded=True)
     got: dict[str, list[Any]] = {"inline": [], "thread": []}
     try:
         for p in problems:

@@ -1,8 +1,8 @@
 """The live runner: the one incremental estimator fed as messages arrive, drawn on a sink.
 
 The library behind ``wsr live``. A ``Source`` (``live.sources``: a replayed
-log, a list of records, or the hardware drivers) is read by a reader thread into a bounded
-queue; the main thread releases records in stamp order through a bounded
+log, a list of records, or the hardware drivers) is read by a reader thread
+into a bounded queue; the main thread releases records in stamp order through a bounded
 reorder window and feeds them to the same :class:`~wsr_gtsam.core.estimator.Estimator`
 that ``wsr optimize`` uses (each keyframe → one iSAM2 update, each loop → loop
 factor + update, each scan → frame dots through the pipeline's
@@ -31,11 +31,15 @@ Robustness (each counted in ``LiveResult`` and logged):
   memory stays bounded; how far behind schedule it fell is reported;
 * an iSAM2 update that throws (e.g. an indeterminant system after a loop):
   the graph is re-solved by batch LM and iSAM2 rebuilt from that solution.
+
+``LiveRunner`` is one state machine over the estimator, the tracker, the
+reorder buffer, the recorder and the refresh worker; it stays one class (and
+this module over 600 lines) because its steps share that state at every
+record. The thread hand-overs are in ``threads.py``.
 """
 
 from __future__ import annotations
 
-import collections
 import contextlib
 import dataclasses
 import logging
@@ -71,6 +75,7 @@ from wsr_gtsam.io.log import LogWriter
 from wsr_gtsam.live.reorder import ReorderBuffer
 from wsr_gtsam.live.results import LatencyStats, LiveResult, write_live_result
 from wsr_gtsam.live.sources import Source
+from wsr_gtsam.live.threads import END, Handoff, WindowWorker
 from wsr_gtsam.pipeline import (
     ResultSink,
     assemble_result,
@@ -153,141 +158,6 @@ class LiveOptions:
             )
 
 
-_END = object()
-
-
-class _Handoff:
-    """Bounded hand-over from the reader thread to the main loop, taken in bulk.
-
-    A ``queue.Queue`` wakes the blocked reader on every ``get``: at hundreds of
-    records per millisecond that passes the GIL back and forth per record, and
-    each numpy call that releases the GIL in the estimator then waits out the
-    reader's time slice. Here the main loop takes everything buffered at once
-    and the reader is woken only when it waits for room (once per take), or the
-    main loop only when it waits for data. Nothing waits in the reader that the
-    main loop could already take, so there is no added latency.
-    """
-
-    def __init__(self, maxsize: int) -> None:
-        self.maxsize = maxsize
-        self._buf: collections.deque[Any] = collections.deque()
-        self._cond = threading.Condition(threading.Lock())
-        self._reader_waits = False
-        self._taker_waits = False
-
-    def put(self, item: Any, timeout: float) -> bool:
-        """Append ``item``; waits up to ``timeout`` s for room, False if there was none."""
-        with self._cond:
-            if len(self._buf) >= self.maxsize:
-                self._reader_waits = True
-                self._cond.wait(timeout)
-                self._reader_waits = False
-                if len(self._buf) >= self.maxsize:
-                    return False
-            self._buf.append(item)
-            if self._taker_waits:
-                self._cond.notify_all()
-            return True
-
-    def take_all(self, timeout: float) -> list[Any]:
-        """Everything buffered (oldest first); waits up to ``timeout`` s when empty."""
-        with self._cond:
-            if not self._buf:
-                self._taker_waits = True
-                self._cond.wait(timeout)
-                self._taker_waits = False
-            items = list(self._buf)
-            self._buf.clear()
-            if items and self._reader_waits:
-                self._cond.notify_all()
-            return items
-
-    def empty(self) -> bool:
-        return not self._buf
-
-
-class _WindowWorker:
-    """Runs :class:`LiveWindowGraph` refreshes, on its own thread or inline (``threaded=False``).
-
-    One refresh at a time: ``submit`` only when ``idle``; results (estimate or
-    the reason there is none, with the request's wall time and data stamp) are
-    taken by the main loop with ``take``, which publishes them. GTSAM's sparse
-    algebra releases the GIL; the CustomFactor callbacks do not, so the main
-    loop and the refresh share one core's worth of Python.
-    """
-
-    def __init__(self, graph: LiveWindowGraph, *, threaded: bool) -> None:
-        self.graph = graph
-        self._cond = threading.Condition(threading.Lock())
-        self._job: tuple[WindowProblem, float, int] | None = None
-        self._busy = False
-        self._closed = False
-        self.ready = False  # results wait in ``take`` (read without the lock: a hint)
-        self._results: list[tuple[LiveWindowEstimate | None, str | None, float, int]] = []
-        self._thread: threading.Thread | None = None
-        if threaded:
-            self._thread = threading.Thread(target=self._loop, name="wsr-live-window", daemon=True)
-            self._thread.start()
-
-    def idle(self) -> bool:
-        return not self._busy and self._job is None and not self._closed
-
-    def submit(self, problem: WindowProblem, t_request: float, stamp: int) -> None:
-        """Refresh over ``problem`` (a ``WindowProblem``); ``t_request``: monotonic s."""
-        if self._thread is None:
-            self._run((problem, t_request, stamp))
-            return
-        with self._cond:
-            self._job = (problem, t_request, stamp)
-            self._cond.notify_all()
-
-    def take(self) -> list[tuple[LiveWindowEstimate | None, str | None, float, int]]:
-        """Finished refreshes: (estimate or None, why none, latency s, data stamp ns)."""
-        with self._cond:
-            out, self._results = self._results, []
-            self.ready = False
-        return out
-
-    def close(self) -> None:
-        """Finish the refresh in progress (if any) and end the thread."""
-        with self._cond:
-            self._closed = True
-            self._job = None
-            self._cond.notify_all()
-        if self._thread is not None:
-            self._thread.join()
-            self._thread = None
-
-    def _loop(self) -> None:
-        while True:
-            with self._cond:
-                while self._job is None and not self._closed:
-                    self._cond.wait()
-                if self._closed:
-                    return
-                job, self._job = self._job, None
-                self._busy = True
-            assert job is not None
-            self._run(job)
-
-    def _run(self, job: tuple[WindowProblem, float, int]) -> None:
-        problem, t_request, stamp = job
-        est: LiveWindowEstimate | None = None
-        why: str | None = None
-        try:
-            est = self.graph.update(problem)
-        except WsrError as exc:
-            why = str(exc)
-        except Exception as exc:  # GTSAM raised: counted, the next request seeds afresh
-            why = f"{type(exc).__name__}: {exc}"
-            self.graph.reset()
-        latency = time.monotonic() - t_request
-        with self._cond:
-            self._results.append((est, why, latency, stamp))
-            self._busy = False
-            self.ready = True
-
-
 class LiveRunner:
     """Feeds one :class:`Estimator` from a :class:`Source` as records arrive (module docstring).
 
@@ -319,7 +189,7 @@ class LiveRunner:
         self.tracker = FrameTracker(self.mount, config.scan)
         self.estimator.set_scan_handler(self._on_scan)
         self.reorder = ReorderBuffer(round(options.reorder_window_s * 1e9), config.topics)
-        self._queue = _Handoff(options.queue_size)
+        self._queue = Handoff(options.queue_size)
         self._stop = threading.Event()
         self._stop_reason = "end of input"
         self._reader_error: BaseException | None = None
@@ -346,14 +216,14 @@ class LiveRunner:
         self._anchored: list[FrameDots] = []
         self._last_flush = time.monotonic()
         # frame-aware refreshes
-        self._window: _WindowWorker | None = None
+        self._window: WindowWorker | None = None
         if config.window.enabled and options.window_refresh_s > 0:
             graph = LiveWindowGraph(
                 config,
                 max_iterations=options.window_iterations,
                 window_keyframes=options.window_keyframes,
             )
-            self._window = _WindowWorker(graph, threaded=options.window_thread)
+            self._window = WindowWorker(graph, threaded=options.window_thread)
         self._window_next: int | None = None  # stamp at which the next refresh is due
         self._window_pending = False
         self._window_lat: list[float] = []
@@ -384,7 +254,7 @@ class LiveRunner:
             self._reader_error = exc
         finally:
             # the main thread drains until it sees the end marker
-            while not self._queue.put(_END, timeout=0.1):
+            while not self._queue.put(END, timeout=0.1):
                 pass
 
     def _inline_taker(self, chunk: int = 256) -> Callable[[float], list[Any]]:
@@ -395,7 +265,7 @@ class LiveRunner:
         def take(_timeout: float) -> list[Any]:
             items: list[Any] = []
             if self._stop.is_set():
-                return [_END]
+                return [END]
             try:
                 for rec in it:
                     due = due_of(rec) if due_of is not None else None
@@ -404,7 +274,7 @@ class LiveRunner:
                         return items
             except BaseException as exc:  # raised by run() like a reader thread's error
                 self._reader_error = exc
-            items.append(_END)
+            items.append(END)
             return items
 
         return take
@@ -415,11 +285,7 @@ class LiveRunner:
         """Consume the source until it ends or ``stop()``; then the batch stages. Blocking."""
         opts = self.options
         if self.record_path is not None:
-            self._writer = LogWriter(self.record_path, self.config.topics, atomic=False)
-            self._writer.write_mount(self.mount)
-            if self.source.window_truth is not None:
-                self._writer.write_window_truth(self.source.window_truth)
-            self._writer.flush()
+            self._start_recording(self.record_path)
         # A source that never waits (``inline``: a log replayed at max rate from memory)
         # is pulled by this thread itself: a reader thread would only add GIL hand-overs.
         inline = bool(getattr(self.source, "inline", False))
@@ -463,18 +329,7 @@ class LiveRunner:
                     )
                     stalled = False
                 self._max_depth = max(self._max_depth, len(items))
-                ended = False
-                for item in items:
-                    if item is _END:
-                        ended = True
-                        break
-                    rec, due = item
-                    try:
-                        released = self.reorder.push(rec, due)
-                    except InputError as exc:
-                        self._count_invalid(exc)
-                        continue
-                    self._process_all(released)
+                ended = self._take(items)
                 # idle time counts from when the last record taken was handled
                 last_data = time.monotonic()
                 if ended:
@@ -498,6 +353,31 @@ class LiveRunner:
                 self._window.close()
             if self._writer is not None:
                 self._writer.close()
+
+    def _start_recording(self, path: str | Path) -> None:
+        """Open the recorded log: the mount and any window truth first."""
+        self._writer = LogWriter(path, self.config.topics, atomic=False)
+        self._writer.write_mount(self.mount)
+        if self.source.window_truth is not None:
+            self._writer.write_window_truth(self.source.window_truth)
+        self._writer.flush()
+
+    def _take(self, items: list[Any]) -> bool:
+        """Push taken records through the reorder buffer and process what it releases.
+
+        Returns whether the source's end marker was among them.
+        """
+        for item in items:
+            if item is END:
+                return True
+            rec, due = item
+            try:
+                released = self.reorder.push(rec, due)
+            except InputError as exc:
+                self._count_invalid(exc)
+                continue
+            self._process_all(released)
+        return False
 
     def _process_all(self, items: list[tuple[Record, float]]) -> None:
         for rec, due in items:
