@@ -216,8 +216,8 @@ class WindowGraphConfig:
     gyro_noise_rad_per_sqrt_s: float = 5e-4  # heading random walk of the integrated gyro
     gyro_floor_rad: float = 2e-4  # σ floor of a keyframe edge's gyro turn
     gyro_scale_prior_sigma: float = 0.02  # multiplier on the yaw rate, around 1
-    # one gyro-bias variable per this much time: the harsh MPU's bias walks ~0.3 mrad/s
-    # in 10 s: mrad of heading within a 25 s segment (harsh corners mean 4.1 → 3.2 mm)
+    # one gyro-bias variable per this much time: short enough that a walking bias stays
+    # constant within a segment (benchmarks/results/window_graph_notes.md, "Gyro")
     bias_segment_s: float = 10.0
     stage_m: float = 2.0  # batch solve over growing prefixes of this much path, doubling
     stage_max_step_m: float = 1.5  # ... adding at most this much path per stage

@@ -1,9 +1,8 @@
 """Append-only arrays for the streams an estimator keeps (states, odometry, gyro, face dots).
 
 A live run snapshots everything received so far about once a second for the
-window refresh; rebuilding arrays from Python lists of small arrays made that
-snapshot grow with the drive (≈ 16 ms per 3 minutes of data on the bundled
-recording, i.e. ~0.3 s after an hour). ``Rows`` appends in amortised O(1) and
+window refresh; rebuilding arrays from Python lists of small arrays would make
+that snapshot grow with the drive. ``Rows`` appends in amortised O(1) and
 hands out its filled part as a read-only view, with no copy. A view stays valid
 and unchanged while more rows are appended: rows are only ever written past
 the end of every view handed out, and a reallocation leaves the old buffer to
