@@ -62,8 +62,8 @@ from wsr_gtsam.core.window.model import (
     RectangleModel,
     WindowModel,
     X,
-    _meet,
     make_window_model,
+    meet,
     mount_lateral_of,
     mount_rotation_of,
     poses_of,
@@ -535,8 +535,8 @@ def _polygon_side_std(
         x0 = np.concatenate([[alpha[i], d[i]] for i in idx])
 
         def length(x: FloatArray) -> float:
-            c1 = _meet(x[0], x[1], x[2], x[3])
-            c2 = _meet(x[2], x[3], x[4], x[5])
+            c1 = meet(x[0], x[1], x[2], x[3])
+            c2 = meet(x[2], x[3], x[4], x[5])
             return float(np.linalg.norm(c2 - c1))
 
         J = np.zeros(6)

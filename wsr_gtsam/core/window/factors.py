@@ -31,14 +31,14 @@ import numpy as np
 
 from wsr_gtsam.core.geometry import wrap, wrap_angle
 from wsr_gtsam.core.window.model import (
-    _RECT_NORMAL_ANGLE,
-    _RECT_SIDE_INDEX,
     KEY_C,
     KEY_G,
     KEY_M,
     KEY_R,
     KEY_S,
     KEY_W,
+    RECT_NORMAL_ANGLE,
+    RECT_SIDE_INDEX,
     B,
     L,
     RectangleModel,
@@ -350,8 +350,8 @@ def block_layout(
     nw = np.zeros((0, 2))
     s_cols = r_l_cols = np.zeros(0, dtype=np.int64)
     if rect and terms:
-        nw = np.stack([np.cos(_RECT_NORMAL_ANGLE), np.sin(_RECT_NORMAL_ANGLE)], axis=1)[r_edge]
-        s_cols = col[KEY_S] + _RECT_SIDE_INDEX[r_edge]
+        nw = np.stack([np.cos(RECT_NORMAL_ANGLE), np.sin(RECT_NORMAL_ANGLE)], axis=1)[r_edge]
+        s_cols = col[KEY_S] + RECT_SIDE_INDEX[r_edge]
     elif terms:
         l_col_of = np.full(model.n_edges, -1, dtype=np.int64)
         for j in edges_used:

@@ -30,9 +30,9 @@ KEY_R = gtsam.symbol("r", 0)
 
 # Rectangle edges in W's frame, counter-clockwise from corner (−a/2, −b/2):
 # outward normal angle and which side length (0 → a, 1 → b) sets its distance.
-_RECT_NORMAL_ANGLE = np.array([-np.pi / 2, 0.0, np.pi / 2, np.pi])
-_RECT_SIDE_INDEX = np.array([1, 0, 1, 0])
-_RECT_CORNER_SIGN = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
+RECT_NORMAL_ANGLE = np.array([-np.pi / 2, 0.0, np.pi / 2, np.pi])
+RECT_SIDE_INDEX = np.array([1, 0, 1, 0])
+RECT_CORNER_SIGN = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
 
 
 def key_dim(key: int) -> int:
@@ -72,7 +72,7 @@ class WindowModel:
         raise NotImplementedError
 
 
-def _meet(a1: float, d1: float, a2: float, d2: float) -> FloatArray:
+def meet(a1: float, d1: float, a2: float, d2: float) -> FloatArray:
     """Intersection of the lines n(a1)·p = d1 and n(a2)·p = d2."""
     A = np.array([[np.cos(a1), np.sin(a1)], [np.cos(a2), np.sin(a2)]])
     if abs(np.linalg.det(A)) < 1e-9:
@@ -126,9 +126,9 @@ class RectangleModel(WindowModel):
         w = values.atPose2(KEY_W)
         s = values.atVector(KEY_S)
         ctr = w.translation()
-        alpha = w.theta() + _RECT_NORMAL_ANGLE
+        alpha = w.theta() + RECT_NORMAL_ANGLE
         n = np.stack([np.cos(alpha), np.sin(alpha)], axis=1)
-        d = n @ ctr + 0.5 * s[_RECT_SIDE_INDEX]
+        d = n @ ctr + 0.5 * s[RECT_SIDE_INDEX]
         return wrap_angle(alpha), d
 
     def dot_keys(self, j: int) -> list[int]:
@@ -141,15 +141,15 @@ class RectangleModel(WindowModel):
         w = values.atPose2(KEY_W)
         s = values.atVector(KEY_S)
         ctr = w.translation()
-        alpha = w.theta() + _RECT_NORMAL_ANGLE[j]
+        alpha = w.theta() + RECT_NORMAL_ANGLE[j]
         n = np.array([np.cos(alpha), np.sin(alpha)])
-        d = float(n @ ctr + 0.5 * s[_RECT_SIDE_INDEX[j]])
+        d = float(n @ ctr + 0.5 * s[RECT_SIDE_INDEX[j]])
         z, Jx = _pose_z(pose, alpha, d)
         if not want_j:
             return z, []
         th = pose.theta()
         t = pose.translation()
-        nw = np.array([np.cos(_RECT_NORMAL_ANGLE[j]), np.sin(_RECT_NORMAL_ANGLE[j])])
+        nw = np.array([np.cos(RECT_NORMAL_ANGLE[j]), np.sin(RECT_NORMAL_ANGLE[j])])
         nperp = np.array([-n[1], n[0]])
         Jw = np.zeros((3, 3))
         Jw[0, :2] = -nw  # ∂/∂ centre in W's tangent: −nᵀR(φ)
@@ -157,7 +157,7 @@ class RectangleModel(WindowModel):
         Jw[1, 2] = -np.sin(alpha - th)
         Jw[2, 2] = np.cos(alpha - th)
         Js = np.zeros((3, 2))
-        Js[0, _RECT_SIDE_INDEX[j]] = -0.5
+        Js[0, RECT_SIDE_INDEX[j]] = -0.5
         return z, [Jx, Jw, Js]
 
     def corner_covariances(self, values: gtsam.Values, marginals: gtsam.Marginals) -> FloatArray:
@@ -167,7 +167,7 @@ class RectangleModel(WindowModel):
         keys = gtsam.KeyVector([KEY_W, KEY_S])
         P = marginals.jointMarginalCovariance(keys).fullMatrix()
         out = np.empty((4, 2, 2))
-        for i, sg in enumerate(_RECT_CORNER_SIGN):
+        for i, sg in enumerate(RECT_CORNER_SIGN):
             q = 0.5 * sg * s
             J = np.zeros((2, 5))
             J[:, :2] = R
@@ -230,7 +230,7 @@ class PolygonModel(WindowModel):
             x0 = np.array([alpha[i], d[i], alpha[j], d[j]])
 
             def corner(x: FloatArray) -> FloatArray:
-                return _meet(x[0], x[1], x[2], x[3])
+                return meet(x[0], x[1], x[2], x[3])
 
             J = np.zeros((2, 4))
             for q in range(4):
