@@ -38,7 +38,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-import numpy.typing as npt
 
 from wsr_gtsam.config.schema import Config, as_array
 from wsr_gtsam.core.buffers import Rows
@@ -60,9 +59,7 @@ from wsr_gtsam.core.plain import solve_plain
 from wsr_gtsam.core.solvers import IncrementalSolver, Solution, solve_lm
 from wsr_gtsam.errors import ConfigError, EstimationError, InputError
 from wsr_gtsam.records import Command, Imu, Mount, Odometry, Record, Scan, TruePose
-
-FloatArray = npt.NDArray[np.float64]
-IntArray = npt.NDArray[np.int64]
+from wsr_gtsam.types import FloatArray, IntArray
 
 log = logging.getLogger(__name__)
 
