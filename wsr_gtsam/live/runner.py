@@ -67,7 +67,7 @@ from wsr_gtsam.core.window import (
     LiveWindowEstimate,
     LiveWindowGraph,
     WindowProblem,
-    problem_from_estimator,
+    problem_of_run,
 )
 from wsr_gtsam.errors import ConfigError, EstimationError, InputError, WsrError
 from wsr_gtsam.io import ros_types as rt
@@ -562,12 +562,7 @@ class LiveRunner:
         est = self.estimator
         if len(est.keyframes) < 2:
             raise EstimationError("live window graph: fewer than 2 keyframes")
-        mount = self.tracker.mount
-        sensor = (float(mount.translation[0]), float(mount.translation[1]))
-        # as the batch solve (``solve_for_estimator``): each dot's drop below the laser
-        return problem_from_estimator(
-            est, self.tracker.face_arrays(), sensor, sensor_height_m=float(mount.translation[2])
-        )
+        return problem_of_run(est, self.tracker)
 
     def _collect_window(self) -> None:
         """Publish finished frame-aware refreshes (sink stage "window_graph", /wsr/window)."""

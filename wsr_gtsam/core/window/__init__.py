@@ -43,6 +43,7 @@ from wsr_gtsam.core.window.problem import (
     gyro_data,
     odometry_edges,
     problem_from_estimator,
+    problem_of_run,
 )
 
 __all__ = [
@@ -67,6 +68,7 @@ __all__ = [
     "measure_loops",
     "odometry_edges",
     "problem_from_estimator",
+    "problem_of_run",
     "solve_for_estimator",
     "solve_window_graph",
 ]

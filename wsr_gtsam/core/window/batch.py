@@ -75,7 +75,7 @@ from wsr_gtsam.core.window.problem import (
     OdometryTerm,
     WindowProblem,
     odometry_edges,
-    problem_from_estimator,
+    problem_of_run,
 )
 from wsr_gtsam.errors import EstimationError
 from wsr_gtsam.types import BoolArray, FloatArray, IntArray
@@ -558,10 +558,7 @@ def solve_for_estimator(
     the frame when ``config.loops.verify_with_frame``).
     """
     tracker.require_faces()
-    t = tracker.mount.translation
-    problem = problem_from_estimator(
-        estimator, tracker.face_arrays(), (float(t[0]), float(t[1])), sensor_height_m=float(t[2])
-    )
+    problem = problem_of_run(estimator, tracker)
     loops: list[LoopMeasurement] = []
     if config.loops.verify_with_frame:
         loops = measure_loops(problem, estimate.loops, config)

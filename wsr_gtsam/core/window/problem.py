@@ -18,6 +18,7 @@ import numpy.typing as npt
 
 from wsr_gtsam.core.dots import interpolate_poses
 from wsr_gtsam.core.estimator import Estimator
+from wsr_gtsam.core.frames import FrameTracker
 from wsr_gtsam.core.geometry import compose_points, to_local, wrap_angle
 from wsr_gtsam.core.scan import FaceArrays, FacePoints
 from wsr_gtsam.errors import EstimationError, InputError
@@ -413,4 +414,16 @@ def problem_from_estimator(
         imu_stamps_ns=imu_t if has_imu else None,
         imu_yaw_rate=imu_w if has_imu else None,
         loops=tuple(loops),
+    )
+
+
+def problem_of_run(estimator: Estimator, tracker: FrameTracker) -> WindowProblem:
+    """The problem of everything ``estimator`` and its scan handler ``tracker`` received.
+
+    The dots carry their ray from the laser's mount position and their drop below
+    it; the batch solve and the live refresh both build their problem here.
+    """
+    t = tracker.mount.translation
+    return problem_from_estimator(
+        estimator, tracker.face_arrays(), (float(t[0]), float(t[1])), sensor_height_m=float(t[2])
     )
