@@ -1,7 +1,11 @@
 """``wsr``: the command line. It formats what the library returns; the library does the work.
 
-Exit codes: 0 success, 1 a problem with the input (one line naming the file and
-what is wrong), 2 usage. ``--debug`` shows tracebacks instead.
+Exit codes: 0 success, 1 a problem with a file (the log, a configuration, an
+output path: one line naming the file and what is wrong), 2 usage (a bad or
+conflicting argument). ``--debug`` shows tracebacks instead.
+
+Start-up stays light: every command imports its library (GTSAM, Rerun,
+matplotlib, the drivers) when it runs, so ``wsr --help`` loads none of them.
 """
 
 from __future__ import annotations
@@ -9,17 +13,20 @@ from __future__ import annotations
 import functools
 import logging
 import math
+import os
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Annotated, Any, TypeVar
+from typing import TYPE_CHECKING, Annotated, Any, TypeVar
 
 import typer
-from rich.console import Console
-from rich.table import Table
 
-from wsr_gtsam.errors import WsrError
+from wsr_gtsam import __version__
+from wsr_gtsam.errors import ResultError, WsrError
+
+if TYPE_CHECKING:
+    from rich.console import Console
 
 app = typer.Typer(
     name="wsr",
@@ -27,11 +34,28 @@ app = typer.Typer(
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     add_completion=False,
+    rich_markup_mode=None,  # plain help: flags show no "<bool>" and it prints fast
 )
-out = Console()
-err = Console(stderr=True)
 F = TypeVar("F", bound=Callable[..., Any])
 _state = {"debug": False}
+PRESET_NAMES = ("default", "paper")  # wsr_gtsam.config.PRESETS, without importing it
+SOLVERS = ("isam2", "lm", "plain")
+SUMMARY_WIDTH = 80  # summary lines wrap between items at this width (or the terminal's)
+
+
+@functools.cache
+def _consoles() -> tuple[Console, Console]:
+    from rich.console import Console
+
+    return Console(), Console(stderr=True)
+
+
+def _out() -> Console:
+    return _consoles()[0]
+
+
+def _err() -> Console:
+    return _consoles()[1]
 
 
 def _errors(fn: F) -> F:
@@ -44,20 +68,32 @@ def _errors(fn: F) -> F:
         except WsrError as exc:
             if _state["debug"]:
                 raise
-            err.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+            _err().print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
             raise typer.Exit(1) from None
         except KeyboardInterrupt:
-            err.print("interrupted")
+            _err().print("interrupted")
             raise typer.Exit(130) from None
 
     return wrapper  # type: ignore[return-value]
 
 
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"wsr-gtsam {__version__}")
+        raise typer.Exit()
+
+
 @app.callback()
 def main(
     debug: Annotated[bool, typer.Option("--debug", help="show tracebacks")] = False,
-    verbose: Annotated[int, typer.Option("--verbose", "-v", count=True, help="more log")] = 0,
+    verbose: Annotated[
+        int, typer.Option("--verbose", "-v", count=True, help="more log (-vv: debug)")
+    ] = 0,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="errors only")] = False,
+    version: Annotated[
+        bool,
+        typer.Option("--version", callback=_version, is_eager=True, help="print the version"),
+    ] = False,
 ) -> None:
     """wsr-gtsam: estimate a window's shape from a window-scanning robot's logs."""
     _state["debug"] = debug
@@ -69,52 +105,168 @@ def main(
     )
 
 
-def _config(preset: str, config: Path | None) -> Any:
+# --------------------------------------------------------------------------- arguments
+
+
+def _choice(value: str, choices: Iterable[str], option: str) -> str:
+    """A usage error (exit 2) unless ``value`` is one of ``choices``."""
+    names = tuple(choices)
+    if value not in names:
+        raise typer.BadParameter(f"{value!r}: choose {', '.join(names)}", param_hint=option)
+    return value
+
+
+def _file_preset(path: Path) -> str | None:
+    """The ``preset`` a TOML file names, or None (load_config reports unreadable files)."""
+    import tomllib
+
+    try:
+        value = tomllib.loads(path.read_text(encoding="utf-8")).get("preset")
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return None
+    return value if isinstance(value, str) else None
+
+
+def _config(preset: str | None, config: Path | None) -> Any:
+    """The preset (``--preset``, else the file's ``preset``, else default) under ``--config``.
+
+    A file written by ``wsr optimize`` names its preset; a ``--preset`` that
+    disagrees with it is a usage error naming both, never silently overridden.
+    """
     from wsr_gtsam.config import load_config
     from wsr_gtsam.config import preset as make_preset
 
-    base = make_preset(preset)
+    if preset is not None:
+        _choice(preset, PRESET_NAMES, "--preset")
+    in_file = None if config is None else _file_preset(config)
+    if preset is not None and in_file is not None and in_file != preset:
+        raise typer.BadParameter(
+            f"--preset {preset} conflicts with preset = {in_file!r} in {config}: "
+            "drop --preset, or remove that line from the file",
+            param_hint="--preset",
+        )
+    base = make_preset(preset or in_file or "default")
     return base if config is None else load_config(config, base)
 
 
-class _LazyProgress:
-    """A progress bar that appears only once the work has taken more than a second."""
+def _with_topics(cfg: Any, topic: list[str] | None) -> Any:
+    """``cfg`` with ``--topic NAME=TOPIC`` remaps applied (a bad remap is a usage error)."""
+    if not topic:
+        return cfg
+    import dataclasses
 
-    def __init__(self, label: str, enabled: bool) -> None:
-        self.label, self.enabled = label, enabled
-        self.t0 = time.perf_counter()
+    from wsr_gtsam.pipeline import remap_topics
+
+    try:
+        return dataclasses.replace(cfg, topics=remap_topics(cfg.topics, topic))
+    except WsrError as exc:
+        raise typer.BadParameter(str(exc).removeprefix("--topic "), param_hint="--topic") from None
+
+
+def _check_out_dir(path: Path, option: str) -> None:
+    """Fail before any work when the result folder cannot be created or written."""
+    if path.exists() and not path.is_dir():
+        raise ResultError(f"{path}: exists and is not a folder ({option})")
+    parent = path
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ResultError(f"{path}: cannot create the folder, {parent} is a file ({option})")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ResultError(f"{path}: cannot write into {parent} ({option})")
+
+
+def _check_out_file(path: Path, option: str, *, make_parents: bool) -> None:
+    """Fail before any work when an output file cannot be written."""
+    if path.is_dir():
+        raise ResultError(f"{path}: is a folder, expected a file name ({option})")
+    if not make_parents and not path.parent.is_dir():
+        raise ResultError(f"{path}: the folder {path.parent} does not exist ({option})")
+    _check_out_dir(path.parent, option)
+    if path.exists() and not os.access(path, os.W_OK):
+        raise ResultError(f"{path}: not writable ({option})")
+
+
+class _Steps:
+    """Progress on stderr with the name of the running step; silent when not a terminal.
+
+    ``stage(name)`` shows a step (a pulsing bar); calling with a fraction (0–1)
+    shows the reading of the log as a bar. It disappears when the command ends.
+    """
+
+    def __init__(self, label: str) -> None:
+        self.label = label
         self.bar: Any = None
         self.task: Any = None
+        self.enabled = _err().is_terminal
 
-    def __call__(self, fraction: float) -> None:
-        if not self.enabled:
-            return
-        if self.bar is None:
-            if time.perf_counter() - self.t0 < 1.0:
-                return
-            from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+    def __enter__(self) -> _Steps:
+        if self.enabled:
+            from rich.progress import (
+                BarColumn,
+                Progress,
+                SpinnerColumn,
+                TextColumn,
+                TimeElapsedColumn,
+            )
 
             self.bar = Progress(
-                TextColumn(self.label), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
-                TimeElapsedColumn(), console=err, transient=True,
+                SpinnerColumn(), TextColumn("{task.description}"), BarColumn(),
+                TimeElapsedColumn(), console=_err(), transient=True,
             )  # fmt: skip
             self.bar.start()
-            self.task = self.bar.add_task(self.label, total=1.0)
-        self.bar.update(self.task, completed=fraction)
+            self.task = self.bar.add_task(self.label, total=None)
+        return self
 
-    def close(self) -> None:
+    def stage(self, name: str) -> None:
+        if self.bar is not None:
+            self.bar.update(self.task, description=f"{self.label}: {name}", total=None)
+
+    def __call__(self, fraction: float) -> None:
+        if self.bar is not None:
+            self.bar.update(self.task, total=1.0, completed=fraction)
+
+    def __exit__(self, *exc: object) -> None:
         if self.bar is not None:
             self.bar.stop()
+
+
+# --------------------------------------------------------------------------- summary
 
 
 def _fmt_mm(v: float | None) -> str:
     return "—" if v is None else f"{v * 1000:+.1f}"
 
 
+def _wrapped(head: str, items: Iterable[str], sep: str = "  ", width: int | None = None) -> str:
+    """``head`` and ``items`` on lines of at most ``width``, broken only between items."""
+    w = width or min(_out().width, SUMMARY_WIDTH)
+    lines, line = [], head
+    for item in items:
+        if len(line) + len(sep) + len(item) > w and line.strip():
+            lines.append(line.rstrip())
+            line = "  " + item
+        else:
+            line = f"{line}{sep}{item}" if line else item
+    lines.append(line)
+    return "\n".join(lines)
+
+
+def _solver_note(result: Any) -> str:
+    """What ``--solver`` decided in this run (with the window graph it only seeds that)."""
+    solver = result.estimate.solver
+    if result.window_graph is not None:
+        return f"solver {solver}: the pose adjustment; the window graph after it is solved by LM"
+    return f"solver {solver}: the pose adjustment"
+
+
 def _print_summary(result: Any) -> None:
+    from rich.table import Table
+
+    out, err = _out(), _err()
     est = result.estimate
     opt = result.stages["optimized"]
-    title = f"{Path(result.source).name}: preset {result.config.preset}, solver {est.solver}"
+    title = f"{Path(result.source).name}: preset {result.config.preset}"
     t = Table(title=title, title_justify="left", show_edge=False)
     t.add_column("stage")
     t.add_column("kind")
@@ -122,10 +274,12 @@ def _print_summary(result: Any) -> None:
     t.add_column("± σ (mm)")
     t.add_column("rms (mm)")
     t.add_column("dots", justify="right")
+    problems: list[str] = []
     for name, stage in result.stages.items():
         s = stage.shape
         if s is None:
-            t.add_row(name, "—", stage.problem or "no window", "", "", "")
+            t.add_row(name, "—", "no window (below)", "", "", "")
+            problems.append(f"{name}: no window: {stage.problem or 'no frame dots'}")
             continue
         t.add_row(
             name,
@@ -136,14 +290,21 @@ def _print_summary(result: Any) -> None:
             str(s.n_dots),
         )
     out.print(t)
+    for p in problems:
+        out.print(p, highlight=False, soft_wrap=True)
+    out.print(_solver_note(result), highlight=False, soft_wrap=True)
     if opt.shape is not None:
-        corners = "  ".join(f"({x:.3f}, {y:.3f})" for x, y in opt.shape.corners)
-        out.print(f"corners (odom, m, counter-clockwise): {corners}")
+        corners = [f"({x:.3f}, {y:.3f})" for x, y in opt.shape.corners]
+        head = "corners (odom, m, counter-clockwise):"
+        out.print(_wrapped(head, corners), highlight=False, soft_wrap=True)
         h, h_std = opt.shape.heading_rad, opt.shape.heading_std_rad
         sigma = f" ± {1e3 * h_std:.1f} mrad" if math.isfinite(h_std) else ""
         out.print(f"heading of the longest side (odom): {math.degrees(h):.2f}°{sigma}")
-    loops = ", ".join(f"({lp.s}→{lp.e})" for lp in est.loops) or "none"
-    out.print(f"keyframes {est.n_keyframes}, loops {len(est.loops)}: {loops}")
+    loops = [f"({lp.s}→{lp.e}{'' if lp.verified else ', unverified'})," for lp in est.loops]
+    loops[-1:] = [loops[-1].rstrip(",")] if loops else ["none"]
+    verified = sum(lp.verified for lp in est.loops)
+    head = f"keyframes {est.n_keyframes}, loops {len(est.loops)} ({verified} verified):"
+    out.print(_wrapped(head, loops, sep=" "), highlight=False, soft_wrap=True)
     if result.truth_error:
         te = Table(title="error against the truth", title_justify="left", show_edge=False)
         te.add_column("stage")
@@ -159,101 +320,157 @@ def _print_summary(result: Any) -> None:
     cal = result.calibration()
     if cal is not None:
         parts = [
-            f"distance ×{cal.distance_scale:.4f}",
-            f"turn ×{cal.turn_scale:.4f}",
-            f"curvature {cal.curvature_per_m * 1000:+.1f} mrad/m",
+            f"distance ×{cal.distance_scale:.4f},",
+            f"turn ×{cal.turn_scale:.4f},",
+            f"curvature {cal.curvature_per_m * 1000:+.1f} mrad/m,",
         ]
         if cal.gyro_scale is not None:
-            parts.append(f"gyro ×{cal.gyro_scale:.4f}")
+            parts.append(f"gyro ×{cal.gyro_scale:.4f},")
         if cal.mount_lateral_m is not None:
-            parts.append(f"mount {cal.mount_lateral_m * 1000:+.1f} mm")
+            parts.append(f"mount {cal.mount_lateral_m * 1000:+.1f} mm,")
         if cal.mount_rotation_rad is not None:
             rpy = "/".join(f"{v * 1000:+.1f}" for v in cal.mount_rotation_rad)
-            parts.append(f"bracket roll/pitch/yaw {rpy} mrad")
-        out.print("calibration: " + ", ".join(parts))
-    timing = ", ".join(f"{k} {v:.2f} s" for k, v in result.timings_s.items())
-    out.print(f"timings: {timing}")
+            parts.append(f"bracket roll/pitch/yaw {rpy} mrad,")
+        parts[-1] = parts[-1].rstrip(",")
+        out.print(_wrapped("calibration:", parts, sep=" "), highlight=False, soft_wrap=True)
+    timing = [f"{k} {v:.2f} s," for k, v in result.timings_s.items()]
+    if timing:
+        timing[-1] = timing[-1].rstrip(",")
+    out.print(_wrapped("timings:", timing, sep=" "), highlight=False, soft_wrap=True)
     for w in result.warnings:
-        err.print(f"[yellow]warning:[/] {w}", highlight=False)
+        err.print(f"[yellow]warning:[/] {w}", highlight=False, soft_wrap=True)
     if result.paths is not None:
-        out.print(f"results in {result.paths.out_dir}/")
+        out.print(f"results in {result.paths.out_dir}/", highlight=False, soft_wrap=True)
 
 
-@app.command()
+# --------------------------------------------------------------------------- commands
+
+_TOPIC_HELP = (
+    "remap a topic: NAME=TOPIC, NAME one of cmd_vel, odom, imu, scan, tf_static, "
+    "ground_truth (repeatable)"
+)
+_SOLVER_HELP = (
+    "isam2, lm or plain: how the pose adjustment is solved (paper preset: the result; "
+    "default preset: the start of the window graph, which LM solves)"
+)
+
+
+@app.command(short_help="Re-optimise a log into a result folder.")
 @_errors
 def optimize(
     log: Annotated[Path, typer.Argument(help="an .mcap file or a rosbag2 directory")],
-    preset: Annotated[str, typer.Option(help="default (frame-aware) or paper")] = "default",
+    preset: Annotated[
+        str | None, typer.Option(help="default (frame-aware) or paper [default: default]")
+    ] = None,
     config: Annotated[Path | None, typer.Option(help="TOML file over the preset")] = None,
     out_dir: Annotated[
         Path | None, typer.Option("--out", help="result folder (default results/LOGNAME)")
     ] = None,
-    solver: Annotated[
-        str | None, typer.Option(help="isam2, lm or plain (the paper's pose adjustment)")
-    ] = None,
+    solver: Annotated[str | None, typer.Option(help=_SOLVER_HELP)] = None,
     rrd: Annotated[Path | None, typer.Option(help="also save a Rerun recording")] = None,
-    topic: Annotated[
-        list[str] | None, typer.Option(help="remap a topic: NAME=TOPIC (repeatable)")
-    ] = None,
+    topic: Annotated[list[str] | None, typer.Option(metavar="NAME=TOPIC", help=_TOPIC_HELP)] = None,
     report: Annotated[bool, typer.Option(help="write report.png")] = True,
 ) -> None:
     """Re-optimise a log; write the result folder (window.json, TUM, frame dots, report)."""
-    import dataclasses
+    from wsr_gtsam.pipeline import optimize_log
 
-    from wsr_gtsam.pipeline import optimize_log, remap_topics
-
-    cfg = _config(preset, config)
-    if topic:
-        cfg = dataclasses.replace(cfg, topics=remap_topics(cfg.topics, topic))
-    if solver is not None and solver not in ("isam2", "lm", "plain"):
-        raise typer.BadParameter(f"{solver!r}: choose isam2, lm or plain", param_hint="--solver")
+    if solver is not None:
+        _choice(solver, SOLVERS, "--solver")
+    cfg = _with_topics(_config(preset, config), topic)
     target = out_dir if out_dir is not None else Path("results") / log.stem
-    progress = _LazyProgress(f"optimizing {log.name}", enabled=err.is_terminal)
-    try:
+    _check_out_dir(target, "--out")
+    if rrd is not None:
+        _check_out_file(rrd, "--rrd", make_parents=True)
+    with _Steps(f"optimizing {log.name}") as steps:
         result = optimize_log(
-            log, cfg, solver=solver, out_dir=target, rrd=rrd, report=report, progress=progress
-        )
-    finally:
-        progress.close()
+            log, cfg, solver=solver, out_dir=target, rrd=rrd, report=report,
+            progress=steps, stage=steps.stage,
+        )  # fmt: skip
     _print_summary(result)
 
 
-@app.command()
+@app.command(short_help="Simulate laps along a window frame into a log.")
 @_errors
 def simulate(
     out_path: Annotated[Path, typer.Argument(metavar="OUT.mcap", help="output log")],
     seed: Annotated[int, typer.Option(help="random seed (same seed, same log)")] = 0,
-    window: Annotated[str | None, typer.Option(help="rectangle WIDTHxHEIGHT in m")] = None,
+    window: Annotated[
+        str | None, typer.Option(help="rectangle WIDTHxHEIGHT in m [default: 0.9x1.8]")
+    ] = None,
     polygon: Annotated[str | None, typer.Option(help="inner outline 'x,y;x,y;...' (m)")] = None,
-    laps: Annotated[int, typer.Option(min=1)] = 3,
+    laps: Annotated[int, typer.Option(min=1, help="laps along the frame")] = 3,
     direction: Annotated[str, typer.Option(help="ccw or cw")] = "ccw",
     noise: Annotated[str, typer.Option(help="ideal, paper or harsh")] = "paper",
     scene: Annotated[str, typer.Option(help="lab or facade")] = "lab",
-    resolution: Annotated[float | None, typer.Option(help="scan resolution (deg)")] = None,
+    resolution: Annotated[
+        float | None, typer.Option(help="scan resolution (deg) [default: 0.45]")
+    ] = None,
 ) -> None:
     """Simulate laps along a window frame and write an MCAP log with ground truth."""
-    from wsr_gtsam.sim.cli import simulate_command
+    from wsr_gtsam.errors import ConfigError
+    from wsr_gtsam.sim.simulate import sim_config_from_options, simulate, write_simulation
 
-    path = simulate_command(
-        out_path, seed=seed, window=window, polygon=polygon, laps=laps,
-        direction=direction, noise=noise, scene=scene, resolution_deg=resolution,
-    )  # fmt: skip
-    out.print(f"wrote {path}")
+    try:
+        cfg = sim_config_from_options(
+            window=window, polygon=polygon, laps=laps, direction=direction, noise=noise,
+            scene=scene, scan_resolution_deg=resolution,
+        )  # fmt: skip
+    except ConfigError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    _check_out_file(out_path, "OUT.mcap", make_parents=False)
+    with _Steps(f"simulating {out_path.name}") as steps:
+        steps.stage(f"{laps} lap{'s' if laps != 1 else ''}")
+        sim = simulate(cfg, seed=seed)
+        steps.stage("writing")
+        path = write_simulation(sim, out_path)
+    _out().print(f"wrote {path}", highlight=False, soft_wrap=True)
 
 
-@app.command()
+def _wait_for_ctrl_c(uri: str) -> None:
+    """Tell the user where the data is served, and keep serving until Ctrl-C."""
+    _out().print(
+        f"serving on {uri}: open it with `rerun {uri}` (or in the web viewer); Ctrl-C to stop",
+        highlight=False,
+        soft_wrap=True,
+    )
+    try:
+        while True:
+            time.sleep(0.5)
+    except KeyboardInterrupt:
+        pass
+
+
+@app.command(short_help="Show a log or a result folder in Rerun.")
 @_errors
 def view(
     source: Annotated[Path, typer.Argument(help="a log (.mcap / rosbag2) or a result folder")],
     rrd: Annotated[Path | None, typer.Option(help="save to this .rrd instead of a viewer")] = None,
-    preset: Annotated[str, typer.Option(help="for a log: default or paper")] = "default",
+    serve: Annotated[
+        bool, typer.Option(help="serve on 127.0.0.1 for a viewer elsewhere; prints the URL")
+    ] = False,
+    preset: Annotated[
+        str | None, typer.Option(help="for a log: default or paper [default: default]")
+    ] = None,
     config: Annotated[Path | None, typer.Option(help="for a log: TOML over the preset")] = None,
+    topic: Annotated[list[str] | None, typer.Option(metavar="NAME=TOPIC", help="for a log: " + _TOPIC_HELP)] = None,
 ) -> None:
     """Show trajectories, frame dots, the window and loops in the Rerun viewer."""
     from wsr_gtsam.viz.view import view_source
 
-    path = view_source(source, rrd=rrd, config=_config(preset, config))
-    out.print(f"saved {path}" if path is not None else "sent to the Rerun viewer")
+    if rrd is not None and serve:
+        raise typer.BadParameter("--rrd and --serve: give one, not both")
+    cfg = _with_topics(_config(preset, config), topic)
+    if rrd is not None:
+        _check_out_file(rrd, "--rrd", make_parents=True)
+    with _Steps(f"viewing {source.name}") as steps:
+        path = view_source(
+            source, rrd=rrd, config=cfg, serve=serve, on_serve=_wait_for_ctrl_c,
+            stage=steps.stage,
+        )  # fmt: skip
+    if path is not None:
+        _out().print(f"saved {path}", highlight=False, soft_wrap=True)
+    elif not serve:
+        _out().print("sent to the Rerun viewer")
 
 
 def _rate(text: str) -> float | None:
@@ -268,32 +485,65 @@ def _rate(text: str) -> float | None:
     return rate
 
 
-@app.command()
+def _pacing_note(result: Any, rate: float | None) -> str | None:
+    """At ``--rate max`` the window refreshes pace with wall time, not with the data: say so."""
+    if rate is not None or not result.window_refreshes:
+        return None
+    return (
+        f"window refreshes pace with real time (each starts when the last is done): "
+        f"{result.window_refreshes} over {result.data_span_s:.0f} s of data replayed in "
+        f"{result.wall_s:.1f} s; replay at --rate 1 for refreshes as they come while driving"
+    )
+
+
+@app.command(short_help="Estimate as the messages arrive (replay or robot).")
 @_errors
 def live(
     replay: Annotated[Path | None, typer.Option(help="replay this log as the robot")] = None,
     rate: Annotated[str, typer.Option(help="replay speed: a factor, or 'max'")] = "1.0",
     lidar: Annotated[str | None, typer.Option(help="RPLIDAR serial port (hardware)")] = None,
     base: Annotated[str | None, typer.Option(help="Dynamixel bus serial port (hardware)")] = None,
-    preset: Annotated[str, typer.Option(help="default (frame-aware) or paper")] = "default",
+    preset: Annotated[
+        str | None, typer.Option(help="default (frame-aware) or paper [default: default]")
+    ] = None,
     config: Annotated[Path | None, typer.Option(help="TOML file over the preset")] = None,
+    topic: Annotated[list[str] | None, typer.Option(metavar="NAME=TOPIC", help=_TOPIC_HELP)] = None,
     out_dir: Annotated[Path | None, typer.Option("--out", help="result folder at the end")] = None,
     rrd: Annotated[Path | None, typer.Option(help="stream to this .rrd file")] = None,
     spawn: Annotated[bool, typer.Option(help="stream to a spawned Rerun viewer")] = False,
-    serve: Annotated[bool, typer.Option(help="serve a Rerun viewer on 127.0.0.1")] = False,
+    serve: Annotated[
+        bool, typer.Option(help="serve a Rerun viewer on 127.0.0.1 (prints the URL)")
+    ] = False,
     record: Annotated[Path | None, typer.Option(help="record inputs + outputs to MCAP")] = None,
 ) -> None:
     """Incremental optimisation as messages arrive (Ctrl-C ends cleanly and writes results)."""
-    from wsr_gtsam.live import HardwareSource, ReplaySource, run_live
-
-    cfg = _config(preset, config)
     if (replay is None) == (lidar is None and base is None):
         raise typer.BadParameter("give either --replay LOG or --lidar PORT --base PORT")
+    if replay is None and (lidar is None or base is None):
+        raise typer.BadParameter("hardware needs both --lidar and --base")
+    rate_x = _rate(rate)
+    if spawn and serve:
+        raise typer.BadParameter("--spawn and --serve: give one, not both")
+    cfg = _with_topics(_config(preset, config), topic)
+    if out_dir is not None:
+        _check_out_dir(out_dir, "--out")
+    if rrd is not None:
+        _check_out_file(rrd, "--rrd", make_parents=True)
+    if record is not None:
+        _check_out_file(record, "--record", make_parents=False)
+    if spawn:
+        from wsr_gtsam.viz.view import ALTERNATIVES, viewer_problem
+
+        problem = viewer_problem()
+        if problem is not None:
+            raise ResultError(f"{problem}: {ALTERNATIVES}")
+    from wsr_gtsam.live import HardwareSource, ReplaySource, run_live
+
+    source: Any
     if replay is not None:
-        source: Any = ReplaySource(replay, _rate(rate), topics=cfg.topics)
+        source = ReplaySource(replay, rate_x, topics=cfg.topics)
     else:
-        if lidar is None or base is None:
-            raise typer.BadParameter("hardware needs both --lidar and --base")
+        assert lidar is not None and base is not None
         source = HardwareSource(lidar, base)
     sink = None
     if rrd is not None or spawn or serve:
@@ -301,28 +551,82 @@ def live(
 
         sink = RerunSink("wsr-live", save_path=rrd, spawn=spawn, serve=serve)
         if sink.serve_uri is not None and serve:
-            out.print(f"Rerun: connect a viewer to {sink.serve_uri}")
+            _out().print(f"Rerun: connect a viewer to {sink.serve_uri}", highlight=False)
+    label = f"live {replay.name}" if replay is not None else "live"
     try:
-        result = run_live(cfg, source, sink=sink, record_path=record, out_dir=out_dir)
+        with _Steps(label) as steps:
+            steps.stage("replaying" if replay is not None else "driving (Ctrl-C ends)")
+            result = run_live(cfg, source, sink=sink, record_path=record, out_dir=out_dir)
     finally:
         if sink is not None:
             sink.close()
     _print_summary(result.run)
     for line in result.summary_lines():
-        out.print(line, highlight=False)
+        _out().print(line, highlight=False, soft_wrap=True)
+    note = _pacing_note(result, rate_x if replay is not None else 1.0)
+    if note is not None:
+        _out().print(note, highlight=False, soft_wrap=True)
 
 
-def _mount_optional() -> None:
-    """Commands whose modules may be absent in a partial install (drivers, live)."""
-    try:
-        from drivers.cli import record_cmd, teleop_cmd
-    except ImportError:  # pragma: no cover - drivers are part of the package
-        return
-    app.command("record")(_errors(record_cmd))
-    app.command("teleop")(_errors(teleop_cmd))
+# --------------------------------------------------------------------------- the robot
+
+_LEFT_ID = "Dynamixel ID of the left wheel"
+_RIGHT_ID = "Dynamixel ID of the right wheel"
+_BAUD = "Dynamixel bus baud rate"
+_MAX_V = "speed limit (m/s)"
+_MAX_OMEGA = "turn-rate limit (rad/s)"
 
 
-_mount_optional()
+@app.command("record", short_help="Record the robot's sensors to a log.")
+@_errors
+def record(
+    out: Annotated[Path, typer.Argument(metavar="OUT.mcap", help="output log")],
+    lidar: Annotated[str | None, typer.Option(help="RPLIDAR serial port")] = None,
+    base: Annotated[
+        str | None, typer.Option(help="Dynamixel bus serial port (OpenCR / U2D2)")
+    ] = None,
+    duration: Annotated[float | None, typer.Option(help="seconds; default: until Ctrl-C")] = None,
+    keys: Annotated[
+        bool, typer.Option("--teleop/--no-teleop", help="drive from the keyboard")
+    ] = False,
+    left_id: Annotated[int, typer.Option(help=_LEFT_ID)] = 1,
+    right_id: Annotated[int, typer.Option(help=_RIGHT_ID)] = 2,
+    baud: Annotated[int, typer.Option(help=_BAUD)] = 1_000_000,
+    max_v: Annotated[float, typer.Option(help=_MAX_V)] = 0.22,
+    max_omega: Annotated[float, typer.Option(help=_MAX_OMEGA)] = 2.84,
+) -> None:
+    """Record /scan, /odom, /cmd_vel and /tf_static to OUT (Ctrl-C ends it cleanly)."""
+    if lidar is None and base is None:
+        raise typer.BadParameter("give --lidar PORT, --base PORT or both")
+    if keys and base is None:
+        raise typer.BadParameter("--teleop needs --base")
+    _check_out_file(out, "OUT.mcap", make_parents=False)
+    from drivers.cli import record_cmd
+
+    record_cmd(
+        out, lidar=lidar, base=base, duration=duration, keys=keys, left_id=left_id,
+        right_id=right_id, baud=baud, max_v=max_v, max_omega=max_omega,
+    )  # fmt: skip
+
+
+@app.command("teleop", short_help="Drive the robot from the keyboard.")
+@_errors
+def teleop(
+    base: Annotated[str, typer.Option(help="Dynamixel bus serial port")],
+    left_id: Annotated[int, typer.Option(help=_LEFT_ID)] = 1,
+    right_id: Annotated[int, typer.Option(help=_RIGHT_ID)] = 2,
+    baud: Annotated[int, typer.Option(help=_BAUD)] = 1_000_000,
+    max_v: Annotated[float, typer.Option(help=_MAX_V)] = 0.22,
+    max_omega: Annotated[float, typer.Option(help=_MAX_OMEGA)] = 2.84,
+) -> None:
+    """Drive the robot from the keyboard without recording."""
+    from drivers.cli import teleop_cmd
+
+    teleop_cmd(
+        base=base, left_id=left_id, right_id=right_id, baud=baud, max_v=max_v,
+        max_omega=max_omega,
+    )  # fmt: skip
+
 
 if __name__ == "__main__":  # pragma: no cover
     app()

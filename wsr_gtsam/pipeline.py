@@ -20,7 +20,7 @@ import numpy as np
 import numpy.typing as npt
 
 from wsr_gtsam.config import Config, TopicsConfig
-from wsr_gtsam.core.estimate import Calibration, Estimate
+from wsr_gtsam.core.estimate import Calibration, Estimate, Loop
 from wsr_gtsam.core.estimator import Estimator
 from wsr_gtsam.core.frames import STAGES, FrameTracker, StageDots, stage_dots
 from wsr_gtsam.core.metrics import StageError, truth_error
@@ -34,6 +34,8 @@ FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 Progress = Callable[[float], None]
 """Called with the fraction (0–1) of the log's time span consumed so far."""
+Stage = Callable[[str], None]
+"""Called with the name of each step as it starts (``window graph``, ``writing``, ...)."""
 
 
 @dataclass
@@ -166,10 +168,13 @@ def solve_stages(
     config: Config,
     *,
     solver: str | None = None,
+    stage: Stage | None = None,
 ) -> tuple[Estimate, dict[str, StageResult], Any, dict[str, float]]:
     """Final batch solve, frame dots of each stage, window fits (and the window graph)."""
+    step = stage or (lambda name: None)
     timings: dict[str, float] = {}
     t = time.perf_counter()
+    step("pose adjustment")
     estimate = est.finish(solver)
     timings["solve"] = time.perf_counter() - t
     window_graph = None
@@ -177,14 +182,19 @@ def solve_stages(
         from wsr_gtsam.core.window_graph import solve_for_estimator
 
         t = time.perf_counter()
+        step("window graph")
         window_graph = solve_for_estimator(est, tracker, estimate, config)
         estimate = dataclasses.replace(
-            estimate, optimized=window_graph.poses, covariances=window_graph.covariances
+            estimate,
+            optimized=window_graph.poses,
+            covariances=window_graph.covariances,
+            loops=mark_verified(estimate.loops, window_graph.loops),
         )
         estimate.stats.update({f"window_{k}": v for k, v in window_graph.stats.items()})
         timings["window_graph"] = time.perf_counter() - t
 
     t = time.perf_counter()
+    step("window fits")
     stages: dict[str, StageResult] = {}
     try:
         odo, ekf = est.odometry(), est.ekf_states()
@@ -220,8 +230,53 @@ def solve_stages(
         except EstimationError as exc:
             log.warning("%s stage: no window: %s", name, exc)
             stages[name] = StageResult(name, sd, None, str(exc))
+    same_start(stages)
     timings["shape"] = time.perf_counter() - t
     return estimate, stages, window_graph, timings
+
+
+def mark_verified(loops: Iterable[Loop], measured: Iterable[Any]) -> list[Loop]:
+    """The detector's loops, ``verified`` where the frame dots at their ends aligned.
+
+    ``measured`` are the window graph's loop measurements (objects with ``s`` and
+    ``e``): a loop whose two ends' dots did not align stays unverified.
+    """
+    ok = {(int(m.s), int(m.e)) for m in measured}
+    return [dataclasses.replace(lp, verified=(lp.s, lp.e) in ok) for lp in loops]
+
+
+def same_start(stages: dict[str, StageResult]) -> None:
+    """Start every stage's polygon at the corner nearest the optimised one's first corner.
+
+    A polygon fit may start its corner list at any edge; rolling the others to one
+    start makes their sides comparable column by column (the outline is unchanged).
+    """
+    ref_stage = stages.get("optimized")
+    ref = ref_stage.shape if ref_stage is not None else None
+    if ref is None or ref.kind != "polygon":
+        ref = next((s.shape for s in stages.values() if s.shape and s.shape.kind == "polygon"), None)
+    if ref is None:
+        return
+    c0 = np.asarray(ref.corners, dtype=float)[0]
+    for st in stages.values():
+        sh = st.shape
+        if sh is None or sh.kind != "polygon" or sh is ref:
+            continue
+        k = int(np.argmin(np.linalg.norm(np.asarray(sh.corners, dtype=float) - c0, axis=1)))
+        if k == 0:
+            continue
+
+        def roll(a: Any) -> Any:
+            return np.roll(np.asarray(a), -k, axis=0)
+
+        st.shape = dataclasses.replace(
+            sh,
+            corners=roll(sh.corners),
+            sides_m=roll(sh.sides_m),
+            edge_rms_m=roll(sh.edge_rms_m),
+            sides_std_m=roll(sh.sides_std_m),
+            corners_std_m=roll(sh.corners_std_m),
+        )
 
 
 def optimize_log(
@@ -233,17 +288,24 @@ def optimize_log(
     rrd: str | Path | None = None,
     report: bool = True,
     progress: Progress | None = None,
+    stage: Stage | None = None,
 ) -> RunResult:
     """Re-optimise one log (``.mcap`` file or rosbag2 directory); write the result folder.
 
     ``solver`` overrides ``config.adjust.solver`` for the pose adjustment
-    (``isam2``, ``lm`` or ``plain``). Raises ``WsrError`` subclasses only.
+    (``isam2``, ``lm`` or ``plain``); with ``config.window.enabled`` that
+    adjustment only starts the window graph, which is solved by LM. ``stage``
+    is told the name of each step as it starts. Raises ``WsrError`` subclasses only.
     """
     from wsr_gtsam.io.log import LogReader
 
+    step = stage or (lambda name: None)
     timings: dict[str, float] = {}
     t = time.perf_counter()
-    with LogReader(path, config.topics) as reader:
+    # the frame-aware estimator cannot run without scans: say so with the file and topic
+    require = ("odom", "scan") if config.window.enabled else ("odom",)
+    step("reading")
+    with LogReader(path, config.topics, require=require) as reader:
         summary = reader.summary()
         timings["index"] = time.perf_counter() - t
         mount, mount_source = mount_from(config, reader.mount)
@@ -253,7 +315,9 @@ def optimize_log(
         )
         window_truth = reader.window_truth
     timings["read_and_estimate"] = t_run
-    estimate, stages, window_graph, t_solve = solve_stages(est, tracker, config, solver=solver)
+    estimate, stages, window_graph, t_solve = solve_stages(
+        est, tracker, config, solver=solver, stage=stage
+    )
     timings.update(t_solve)
     result = assemble_result(
         str(path),
@@ -272,6 +336,7 @@ def optimize_log(
     result.warnings = list(summary.warnings)
     if out_dir is not None:
         t = time.perf_counter()
+        step("writing")
         write_outputs(result, out_dir, rrd=rrd, report=report)
         timings["write"] = time.perf_counter() - t
     elif rrd is not None:
@@ -367,7 +432,7 @@ def write_report(result: RunResult, path: str | Path) -> Path:
 def write_outputs(
     result: RunResult, out_dir: str | Path, *, rrd: str | Path | None = None, report: bool = True
 ) -> Any:
-    """Write the result folder of DESIGN.md (and the ``.rrd`` when asked)."""
+    """Write the result folder (docs/design.md, Outputs), and the ``.rrd`` when asked."""
     from wsr_gtsam.io.results import PlacedDots, write_result_folder
 
     extra: dict[str, Callable[[Path], object]] = {}

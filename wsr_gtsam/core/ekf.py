@@ -397,6 +397,7 @@ class Ekf:
         self._stop: _Stop | None = None  # the zero-command stretch being read for the bias
         self.stop_window_ns = round(c.stop_window_s * 1e9)
         self._warned_gyro = False
+        self._any_imu = False  # a gyro sample arrived at some point
 
     @property
     def x(self) -> FloatArray:
@@ -436,6 +437,7 @@ class Ekf:
             return  # not after the newest: nothing new to interpolate
         if self.t_ns is not None and stamp_ns < self.t_ns:
             self.stats.n_late_imu += 1
+        self._any_imu = True
         self._imu_t.append(int(stamp_ns))
         self._imu_w.append(float(yaw_rate))
 
@@ -471,7 +473,8 @@ class Ekf:
             if self.use_gyro:
                 self.stats.n_gyro_fallback += 1
                 if not self._warned_gyro:
-                    log.warning(
+                    # without any gyro sample the log reader says so once, for the whole log
+                    (log.warning if self._any_imu else log.info)(
                         "no gyro sample within %.3f s of odometry stamp %d ns: "
                         "EKF yaw rate from the command",
                         self.config.imu_timeout_s,

@@ -31,7 +31,7 @@ import math
 import os
 import struct
 import zlib
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -74,6 +74,19 @@ _ROLE_TYPES: dict[str, tuple[str, ...]] = {
     "ground_truth": (rt.ODOMETRY,),
 }
 _STREAM_ROLES = ("cmd_vel", "odom", "imu", "scan", "ground_truth")
+
+
+def _remap_hint(role: str, topics: Mapping[str, Any], counts: Mapping[str, int]) -> str:
+    """``; remap with --topic odom=/wheel/odom`` for the present topics of the role's type."""
+    want = _ROLE_TYPES[role]
+    match = sorted(
+        t for t, s in topics.items() if counts.get(t) and any(w in s.msgtype for w in want)
+    )
+    if not match:
+        return f"; remap with --topic {role}=TOPIC (or [topics] {role} in the configuration)"
+    return f"; remap with --topic {role}={match[0]}" + (
+        f" (also of its type: {', '.join(match[1:])})" if len(match) > 1 else ""
+    )
 # (type, role) → message converter of the reference decode path (None: Twist, log stamp)
 _FROM_MSG: dict[tuple[str, str], Callable[[Any], Record] | None] = {
     (rt.TWIST, "cmd_vel"): None,
@@ -553,7 +566,10 @@ class LogReader:
             topic = getattr(self.topics, r)
             if not counts.get(topic):
                 cut = "; the file is truncated" if any(fc.truncated for fc in contents) else ""
-                raise LogError(f"{name}: no messages on {topic} (topics present: {present}){cut}")
+                hint = _remap_hint(r, topic_summaries, counts)
+                raise LogError(
+                    f"{name}: no messages on {topic} (topics present: {present}){cut}{hint}"
+                )
 
         # Merge all streams by a stable sort: equal stamps keep the role order of
         # _STREAM_ROLES (the simulator's record order), then the order stored in the log.
@@ -580,6 +596,11 @@ class LogReader:
             warnings.append(
                 f"no messages on {self.topics.cmd_vel}:"
                 " the estimator falls back to the odometry twist"
+            )
+        if "imu" not in roles_present:
+            warnings.append(
+                f"no messages on {self.topics.imu}: no gyro, so the EKF takes the yaw rate"
+                " from the command and the window graph estimates no gyro bias"
             )
 
         self.mount = self._mount(tf_msgs, warnings)
