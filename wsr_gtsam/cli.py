@@ -452,7 +452,9 @@ def view(
         str | None, typer.Option(help="for a log: default or paper [default: default]")
     ] = None,
     config: Annotated[Path | None, typer.Option(help="for a log: TOML over the preset")] = None,
-    topic: Annotated[list[str] | None, typer.Option(metavar="NAME=TOPIC", help="for a log: " + _TOPIC_HELP)] = None,
+    topic: Annotated[
+        list[str] | None, typer.Option(metavar="NAME=TOPIC", help="for a log: " + _TOPIC_HELP)
+    ] = None,
 ) -> None:
     """Show trajectories, frame dots, the window and loops in the Rerun viewer."""
     from wsr_gtsam.viz.view import view_source

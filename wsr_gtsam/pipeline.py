@@ -211,7 +211,7 @@ def solve_stages(
         )
     except EstimationError as exc:
         problem = str(exc)
-        log.warning("%s", problem)
+        log.info("%s", problem)  # the result carries it: the caller shows it once
         stages = {s: StageResult(s, None, None, problem) for s in STAGES}
         timings["shape"] = time.perf_counter() - t
         return estimate, stages, window_graph, timings
@@ -228,7 +228,7 @@ def solve_stages(
                 shape = fit_window(sd.xy, config.shape, order=sd.dots.stamps_ns)
             stages[name] = StageResult(name, sd, shape)
         except EstimationError as exc:
-            log.warning("%s stage: no window: %s", name, exc)
+            log.info("%s stage: no window: %s", name, exc)  # shown once, by the caller
             stages[name] = StageResult(name, sd, None, str(exc))
     same_start(stages)
     timings["shape"] = time.perf_counter() - t
@@ -254,7 +254,9 @@ def same_start(stages: dict[str, StageResult]) -> None:
     ref_stage = stages.get("optimized")
     ref = ref_stage.shape if ref_stage is not None else None
     if ref is None or ref.kind != "polygon":
-        ref = next((s.shape for s in stages.values() if s.shape and s.shape.kind == "polygon"), None)
+        ref = next(
+            (s.shape for s in stages.values() if s.shape and s.shape.kind == "polygon"), None
+        )
     if ref is None:
         return
     c0 = np.asarray(ref.corners, dtype=float)[0]
@@ -266,17 +268,9 @@ def same_start(stages: dict[str, StageResult]) -> None:
         if k == 0:
             continue
 
-        def roll(a: Any) -> Any:
-            return np.roll(np.asarray(a), -k, axis=0)
-
-        st.shape = dataclasses.replace(
-            sh,
-            corners=roll(sh.corners),
-            sides_m=roll(sh.sides_m),
-            edge_rms_m=roll(sh.edge_rms_m),
-            sides_std_m=roll(sh.sides_std_m),
-            corners_std_m=roll(sh.corners_std_m),
-        )
+        fields = ("corners", "sides_m", "edge_rms_m", "sides_std_m", "corners_std_m")
+        rolled = {f: np.roll(np.asarray(getattr(sh, f)), -k, axis=0) for f in fields}
+        st.shape = dataclasses.replace(sh, **rolled)
 
 
 def optimize_log(
@@ -316,7 +310,7 @@ def optimize_log(
         window_truth = reader.window_truth
     timings["read_and_estimate"] = t_run
     estimate, stages, window_graph, t_solve = solve_stages(
-        est, tracker, config, solver=solver, stage=stage
+        est, tracker, config, solver=solver, stage=step
     )
     timings.update(t_solve)
     result = assemble_result(
@@ -413,20 +407,22 @@ def write_rrd(result: RunResult, rrd: str | Path) -> Path:
     return Path(rrd)
 
 
+def _report_args(result: RunResult) -> dict[str, Any]:
+    """The keyword arguments of ``viz.report.render_report`` for a run."""
+    return {
+        "dots_by_stage": result.dots_xy(),
+        "shapes_by_stage": result.shapes(),
+        "truth_corners": None if result.truth is None else np.array(result.truth.corners),
+        "truth_poses": result.truth_poses,
+        "title": f"{Path(result.source).name} — preset {result.config.preset}",
+    }
+
+
 def write_report(result: RunResult, path: str | Path) -> Path:
     """Render ``report.png`` (the paper's Figures 11–14) for a run."""
     from wsr_gtsam.viz.report import render_report
 
-    truth_corners = None if result.truth is None else np.array(result.truth.corners)
-    return render_report(
-        path,
-        result.estimate,
-        dots_by_stage=result.dots_xy(),
-        shapes_by_stage=result.shapes(),
-        truth_corners=truth_corners,
-        truth_poses=result.truth_poses,
-        title=f"{Path(result.source).name} — preset {result.config.preset}",
-    )
+    return render_report(path, result.estimate, **_report_args(result))
 
 
 def write_outputs(

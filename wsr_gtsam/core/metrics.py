@@ -280,3 +280,32 @@ def truth_error(
         )
         for st in stages
     }
+
+
+def outline_residuals(
+    points: npt.ArrayLike, corners: npt.ArrayLike
+) -> tuple[FloatArray, FloatArray]:
+    """Where each point lies along a closed outline, and how far off it (m).
+
+    Returns ``(s, d)``: ``s`` the arc length (m) from corner 0 to the point's
+    foot on its nearest edge (edge ``i`` = corner ``i`` → ``i+1``), ``d`` the
+    signed distance to that edge, positive outside a counter-clockwise outline.
+    What a plot of millimetre residuals along the frame needs.
+    """
+    p = np.asarray(points, dtype=float).reshape(-1, 2)
+    c = counter_clockwise(_as_corners(corners, "outline"))
+    a, b = c, np.roll(c, -1, axis=0)
+    ab = b - a  # (M, 2)
+    length = np.linalg.norm(ab, axis=1)
+    rel = p[:, None, :] - a[None, :, :]  # (N, M, 2)
+    t = np.clip(np.einsum("nmk,mk->nm", rel, ab) / np.maximum(length**2, 1e-300), 0.0, 1.0)
+    foot = a[None] + t[..., None] * ab[None]
+    dist = np.linalg.norm(p[:, None, :] - foot, axis=2)
+    k = np.argmin(dist, axis=1) if len(p) else np.zeros(0, dtype=np.int64)
+    rows = np.arange(len(p))
+    # outside of a counter-clockwise edge: the point is to its right (negative cross product)
+    cross = ab[k, 0] * rel[rows, k, 1] - ab[k, 1] * rel[rows, k, 0]
+    start = np.concatenate([[0.0], np.cumsum(length)[:-1]])
+    s = start[k] + t[rows, k] * length[k]
+    d = np.where(cross < 0, 1.0, -1.0) * dist[rows, k]
+    return s.astype(float), d.astype(float)

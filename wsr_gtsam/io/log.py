@@ -87,6 +87,8 @@ def _remap_hint(role: str, topics: Mapping[str, Any], counts: Mapping[str, int])
     return f"; remap with --topic {role}={match[0]}" + (
         f" (also of its type: {', '.join(match[1:])})" if len(match) > 1 else ""
     )
+
+
 # (type, role) → message converter of the reference decode path (None: Twist, log stamp)
 _FROM_MSG: dict[tuple[str, str], Callable[[Any], Record] | None] = {
     (rt.TWIST, "cmd_vel"): None,

@@ -2,10 +2,19 @@
 
 Top row, Figure 11 (a) measurement, (b) pose estimation (EKF), (c) loop
 closure (optimised): the keyframe trajectory as a line, the frame dots of that
-stage, the window fitted to them (dashed) and, in simulation, the true window
-(black). Bottom row, Figures 12–14: x, y and heading θ over time for the three
-stages (and the truth). θ is unwrapped so that laps read as a ramp, as in the
-paper's Figure 14. odom frame, metres, radians, seconds from the first keyframe.
+stage, the window fitted to them (dashed), the loops and, in simulation, the
+true window (black); then (d) the millimetres those panels cannot show: each
+optimised (and EKF) frame dot's signed distance to the optimised window, along
+the outline from its first corner, with the true window's offset from it.
+Bottom row, Figures 12–14: x, y and heading θ over time for the three stages
+(and the truth). θ is unwrapped so that laps read as a ramp, as in the paper's
+Figure 14. odom frame, metres, radians, seconds from the first keyframe.
+
+The axes of (a)–(c) are set by the trajectories and the windows, and by the
+frame dots only within their 1st–99th percentiles, so a few stray dots metres
+away cannot shrink the window to a corner of the panel. At most
+``MAX_PLOTTED_DOTS`` dots per stage are drawn (an even subsample: the files
+keep every dot).
 
 The image is always ``REPORT_SIZE_PX`` pixels (no tight bounding box), so
 tools and tests can rely on its size.
@@ -13,6 +22,7 @@ tools and tests can rely on its size.
 
 from __future__ import annotations
 
+import textwrap
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -22,14 +32,22 @@ import numpy.typing as npt
 # a bare Figure renders through Agg without pyplot: no display, no global backend switch
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
 
 from wsr_gtsam.core.estimate import Estimate
-from wsr_gtsam.core.metrics import STAGES, WindowShapeLike
+from wsr_gtsam.core.metrics import STAGES, WindowShapeLike, outline_residuals
 from wsr_gtsam.errors import ResultError
 
 FIGSIZE_IN = (16.0, 10.0)
 DPI = 100
 REPORT_SIZE_PX = (int(FIGSIZE_IN[0] * DPI), int(FIGSIZE_IN[1] * DPI))  # (width, height)
+TICKS = 6  # at most this many labelled ticks per axis: ticks are most of the drawing time
+PNG_COMPRESSION = 3  # zlib level: a fraction of the default's time for a slightly larger file
+MAX_PLOTTED_DOTS = 4000  # per stage and panel: enough to see the frame, cheap to draw
+REASON_WIDTH = 48  # characters per line of a stage's "no window" reason under its title
+REASON_LINES = 3
+LOOP_COLOR = "#9467bd"
+WINDOW_COLOR = "#ff7f0e"
 
 STAGE_COLORS: dict[str, str] = {
     "measured": "#d62728",
@@ -60,13 +78,109 @@ def _closed(c: npt.ArrayLike) -> np.ndarray:
     return np.vstack([a, a[:1]])
 
 
+def _decimated(xy: np.ndarray, n_max: int = MAX_PLOTTED_DOTS) -> np.ndarray:
+    """Every k-th row so that at most ``n_max`` remain (an even, deterministic subsample)."""
+    return xy if len(xy) <= n_max else xy[:: -(-len(xy) // n_max)]
+
+
+def _reason(text: str) -> str:
+    """A failure reason on at most ``REASON_LINES`` lines, cut only between words."""
+    lines = textwrap.wrap(text, REASON_WIDTH, break_long_words=False)
+    if len(lines) > REASON_LINES:
+        lines = lines[:REASON_LINES]
+        lines[-1] = textwrap.shorten(lines[-1] + " …", REASON_WIDTH, placeholder=" …")
+        if not lines[-1].endswith("…"):
+            lines[-1] += " …"
+    return "\n".join(lines)
+
+
 def _shape_text(shape: WindowShapeLike | str | None) -> str:
     if shape is None:
         return "no window"
     if isinstance(shape, str):
-        return shape if len(shape) < 60 else shape[:57] + "..."
+        return _reason(shape)
     sides = " × ".join(f"{1000 * s:.1f}" for s in np.asarray(shape.sides_m).ravel())
     return f"{shape.kind}: {sides} mm, rms {1000 * shape.rms_m:.1f} mm"
+
+
+def _extent(
+    estimate: Estimate,
+    stage_dots: Mapping[str, np.ndarray],
+    shapes: Mapping[str, WindowShapeLike | str | None],
+    truth_c: np.ndarray | None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) of (a)–(c): trajectories, windows, and the 1st–99th percentile of the dots."""
+    pts = [np.asarray(getattr(estimate, s))[:, :2] for s in STAGES]
+    pts += [np.asarray(sh.corners, dtype=float) for sh in shapes.values() if _is_shape(sh)]
+    if truth_c is not None:
+        pts.append(truth_c)
+    for xy in stage_dots.values():
+        if len(xy):
+            pts.append(np.percentile(xy, [1.0, 99.0], axis=0))
+    pts = [p for p in pts if len(p)]
+    allp = np.vstack(pts) if pts else np.zeros((1, 2))
+    return allp.min(axis=0), allp.max(axis=0)
+
+
+def _is_shape(shape: object) -> bool:
+    return shape is not None and not isinstance(shape, str)
+
+
+def _residual_panel(
+    ax: object,
+    stage_dots: Mapping[str, np.ndarray],
+    shapes: Mapping[str, WindowShapeLike | str | None],
+    truth_c: np.ndarray | None,
+) -> None:
+    """(d): the dots' signed distance (mm, + outside) to the optimised window along its outline."""
+    from matplotlib.axes import Axes
+
+    assert isinstance(ax, Axes)
+    ref = shapes.get("optimized")
+    ax.set_title(
+        "(d) distance to the optimised window\n(+ outside the frame's inner edge)", fontsize=9
+    )
+    ax.set_xlabel("along the outline from corner 0 (m)")
+    ax.set_ylabel("distance (mm)")
+    ax.grid(True, lw=0.3)
+    if not _is_shape(ref):
+        ax.text(0.5, 0.5, "no optimised window", ha="center", va="center", transform=ax.transAxes)
+        return
+    corners = np.asarray(ref.corners, dtype=float)  # type: ignore[union-attr]
+    spread: list[np.ndarray] = []
+    for stage in ("ekf", "optimized"):
+        xy = _decimated(stage_dots.get(stage, np.zeros((0, 2))))
+        if not len(xy):
+            continue
+        pos, d = outline_residuals(xy, corners)
+        ax.scatter(
+            pos, 1000 * d, s=2, color=STAGE_COLORS[stage], alpha=0.4, linewidths=0,
+            label=f"{stage} dots",
+        )  # fmt: skip
+        spread.append(1000 * d)
+    if truth_c is not None:
+        perim = np.concatenate(
+            [np.linspace(truth_c[i], truth_c[i + 1], 50) for i in range(len(truth_c) - 1)]
+        )
+        pos, d = outline_residuals(perim, corners)
+        order = np.argsort(pos)
+        ax.plot(
+            pos[order], 1000 * d[order], color=STAGE_COLORS["truth"], lw=1.0, label="true window"
+        )
+        spread.append(1000 * d)
+    length = float(np.sum(np.linalg.norm(np.roll(corners, -1, axis=0) - corners, axis=1)))
+    edges = np.concatenate(
+        [[0.0], np.cumsum(np.linalg.norm(np.diff(_closed(corners), axis=0), axis=1))]
+    )
+    for e in edges[1:-1]:
+        ax.axvline(e, color="#999999", lw=0.6, ls=":")
+    ax.axhline(0.0, color=WINDOW_COLOR, lw=1.0, ls="--")
+    if spread:
+        v = np.concatenate(spread)
+        lim = max(5.0, float(np.percentile(np.abs(v), 98)) * 1.3)
+        ax.set_ylim(-lim, lim)
+    ax.set_xlim(0.0, length)
+    ax.legend(loc="upper right", fontsize=7, markerscale=3)
 
 
 def build_report(
@@ -88,24 +202,20 @@ def build_report(
     shapes = shapes_by_stage or {}
     fig = Figure(figsize=FIGSIZE_IN, dpi=DPI)
     FigureCanvasAgg(fig)
-    grid = fig.add_gridspec(2, 3, height_ratios=[1.5, 1.0], hspace=0.28, wspace=0.22)
+    # top: (a)–(c) three columns each, (d) three; bottom: Figures 12–14, four columns each
+    grid = fig.add_gridspec(2, 12, height_ratios=[1.5, 1.0], hspace=0.32, wspace=1.2)
     t0 = int(estimate.stamps_ns[0]) if n else 0
     t = (np.asarray(estimate.stamps_ns, dtype=np.int64) - t0) / 1e9
     truth_c = None if truth_corners is None else _closed(truth_corners)
+    stage_dots = {st: _dots_xy(dots[st]) if st in dots else np.zeros((0, 2)) for st in STAGES}
 
     # Figure 11: a common extent for the three panels so they compare by eye
-    pts = [np.asarray(getattr(estimate, s))[:, :2] for s in STAGES] + [
-        _dots_xy(d) for d in dots.values()
-    ]
-    if truth_c is not None:
-        pts.append(truth_c)
-    allp = np.vstack([p for p in pts if len(p)]) if any(len(p) for p in pts) else np.zeros((1, 2))
-    lo, hi = allp.min(axis=0), allp.max(axis=0)
-    pad = 0.05 * max(float(np.max(hi - lo)), 0.1)
+    lo, hi = _extent(estimate, stage_dots, shapes, truth_c)
+    pad = 0.08 * max(float(np.max(hi - lo)), 0.1)
     for col, stage in enumerate(STAGES):
-        ax = fig.add_subplot(grid[0, col])
+        ax = fig.add_subplot(grid[0, 3 * col : 3 * col + 3])
         color = STAGE_COLORS[stage]
-        xy = _dots_xy(dots[stage]) if stage in dots else np.zeros((0, 2))
+        xy = _decimated(stage_dots[stage])
         if len(xy):
             ax.scatter(
                 xy[:, 0], xy[:, 1], s=2, color=color, alpha=0.5, linewidths=0, label="frame dots"
@@ -115,7 +225,7 @@ def build_report(
         shape = shapes.get(stage)
         if shape is not None and not isinstance(shape, str):
             c = _closed(shape.corners)
-            ax.plot(c[:, 0], c[:, 1], "--", color="#ff7f0e", lw=1.4, label="fitted window")
+            ax.plot(c[:, 0], c[:, 1], "--", color=WINDOW_COLOR, lw=1.4, label="fitted window")
         if truth_c is not None:
             ax.plot(
                 truth_c[:, 0],
@@ -125,19 +235,25 @@ def build_report(
                 label="true window",
             )
         if stage == "optimized":
+            label: str | None = f"loops ({len(estimate.loops)})"
             for lp in estimate.loops:
                 if 0 <= lp.s < n and 0 <= lp.e < n:
                     seg = traj[[lp.s, lp.e], :2]
-                    ax.plot(seg[:, 0], seg[:, 1], color="#9467bd", lw=2.0, marker="o", ms=3)
+                    ax.plot(
+                        seg[:, 0], seg[:, 1], color=LOOP_COLOR, lw=2.0, marker="o", ms=3,
+                        label=label,
+                    )  # fmt: skip
+                    label = None
         ax.set_xlim(lo[0] - pad, hi[0] + pad)
         ax.set_ylim(lo[1] - pad, hi[1] + pad)
         ax.set_aspect("equal", adjustable="box")
-        ax.set_title(f"{PANEL_TITLES[stage]}\n{_shape_text(shape)}", fontsize=10)
+        ax.set_title(f"{PANEL_TITLES[stage]}\n{_shape_text(shape)}", fontsize=9)
         ax.set_xlabel("x (m)")
         if col == 0:
             ax.set_ylabel("y (m)")
         ax.grid(True, lw=0.3)
-        ax.legend(loc="best", fontsize=7, markerscale=3)
+        ax.legend(loc="upper right", fontsize=7, markerscale=3)
+    _residual_panel(fig.add_subplot(grid[0, 9:12]), stage_dots, shapes, truth_c)
 
     # Figures 12–14: x, y, θ over time
     truth_t: np.ndarray | None = None
@@ -154,8 +270,8 @@ def build_report(
         ("y (m)", 1, "Fig. 13  y position"),
         ("θ (rad)", 2, "Fig. 14  heading"),
     ]
-    for col, (label, k, ttl) in enumerate(series):
-        ax = fig.add_subplot(grid[1, col])
+    for col, (ylabel, k, ttl) in enumerate(series):
+        ax = fig.add_subplot(grid[1, 4 * col : 4 * col + 4])
         for stage in STAGES:
             v = np.asarray(getattr(estimate, stage))[:, k]
             ax.plot(
@@ -173,9 +289,12 @@ def build_report(
             )
         ax.set_title(ttl, fontsize=10)
         ax.set_xlabel("time (s)")
-        ax.set_ylabel(label)
+        ax.set_ylabel(ylabel)
         ax.grid(True, lw=0.3)
-        ax.legend(fontsize=7)
+        ax.legend(loc="upper left", fontsize=7)
+    for ax in fig.axes:
+        ax.xaxis.set_major_locator(MaxNLocator(TICKS))
+        ax.yaxis.set_major_locator(MaxNLocator(TICKS))
     loops = len(estimate.loops)
     fig.suptitle(
         title or f"wsr-gtsam: {n} keyframes, {loops} loop{'s' if loops != 1 else ''}", fontsize=13
@@ -204,7 +323,8 @@ def render_report(
         title=title,
     )
     try:
-        fig.savefig(p, dpi=DPI, format="png")  # no bbox_inches="tight": keep the size fixed
+        # no bbox_inches="tight": keep the size fixed
+        fig.savefig(p, dpi=DPI, format="png", pil_kwargs={"compress_level": PNG_COMPRESSION})
     except OSError as exc:
         raise ResultError(f"{p}: cannot write the report ({exc.strerror})") from None
     return p
