@@ -426,6 +426,11 @@ def simulate(
     _out().print(f"wrote {path}", highlight=False, soft_wrap=True)
 
 
+def _idle(seconds: float) -> None:
+    """Sleep while serving (a seam for the tests)."""
+    time.sleep(seconds)
+
+
 def _wait_for_ctrl_c(uri: str) -> None:
     """Tell the user where the data is served, and keep serving until Ctrl-C."""
     _out().print(
@@ -435,7 +440,7 @@ def _wait_for_ctrl_c(uri: str) -> None:
     )
     try:
         while True:
-            time.sleep(0.5)
+            _idle(0.5)
     except KeyboardInterrupt:
         pass
 

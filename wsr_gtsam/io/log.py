@@ -76,11 +76,22 @@ _ROLE_TYPES: dict[str, tuple[str, ...]] = {
 _STREAM_ROLES = ("cmd_vel", "odom", "imu", "scan", "ground_truth")
 
 
-def _remap_hint(role: str, topics: Mapping[str, Any], counts: Mapping[str, int]) -> str:
-    """``; remap with --topic odom=/wheel/odom`` for the present topics of the role's type."""
+def _remap_hint(
+    role: str, topics: Mapping[str, Any], counts: Mapping[str, int], config: TopicsConfig
+) -> str:
+    """``; remap with --topic odom=/wheel/odom``: the present topics of the role's type.
+
+    Topics another role is configured to read come last (``/ground_truth`` is an
+    Odometry too), then the name most like the missing one first.
+    """
+    import difflib
+
     want = _ROLE_TYPES[role]
+    taken = {getattr(config, r) for r in _ROLE_TYPES if r != role}
+    missing = getattr(config, role)
     match = sorted(
-        t for t, s in topics.items() if counts.get(t) and any(w in s.msgtype for w in want)
+        (t for t, s in topics.items() if counts.get(t) and any(w in s.msgtype for w in want)),
+        key=lambda t: (t in taken, -difflib.SequenceMatcher(None, t, missing).ratio(), t),
     )
     if not match:
         return f"; remap with --topic {role}=TOPIC (or [topics] {role} in the configuration)"
@@ -568,7 +579,7 @@ class LogReader:
             topic = getattr(self.topics, r)
             if not counts.get(topic):
                 cut = "; the file is truncated" if any(fc.truncated for fc in contents) else ""
-                hint = _remap_hint(r, topic_summaries, counts)
+                hint = _remap_hint(r, topic_summaries, counts, self.topics)
                 raise LogError(
                     f"{name}: no messages on {topic} (topics present: {present}){cut}{hint}"
                 )

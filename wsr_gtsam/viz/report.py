@@ -180,7 +180,8 @@ def _residual_panel(
         lim = max(5.0, float(np.percentile(np.abs(v), 98)) * 1.3)
         ax.set_ylim(-lim, lim)
     ax.set_xlim(0.0, length)
-    ax.legend(loc="upper right", fontsize=7, markerscale=3)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="upper right", fontsize=7, markerscale=3)
 
 
 def build_report(

@@ -46,7 +46,7 @@ def _estimate_from_folder(folder: object) -> Estimate:
     )
 
 
-def viewer_problem(port: int = VIEWER_PORT, env: dict[str, str] | None = None) -> str | None:
+def viewer_problem(port: int | None = None, env: dict[str, str] | None = None) -> str | None:
     """Why no Rerun viewer can be reached on 127.0.0.1:``port`` nor spawned here; None if one can.
 
     A viewer already listening is always usable; spawning one needs a display
@@ -54,6 +54,7 @@ def viewer_problem(port: int = VIEWER_PORT, env: dict[str, str] | None = None) -
     """
     from wsr_gtsam.viz.rerun_sink import LOOPBACK, _port_open, _rerun_command
 
+    port = VIEWER_PORT if port is None else port
     if _port_open(port):
         return None
     e = os.environ if env is None else env
@@ -98,7 +99,7 @@ def view_source(
     serve: bool = False,
     on_serve: Callable[[str], None] | None = None,
     stage: Callable[[str], None] | None = None,
-    port: int = VIEWER_PORT,
+    port: int | None = None,
 ) -> Path | None:
     """Show ``source`` (a log, or a folder holding ``window.json``); save to ``rrd`` if given.
 
@@ -107,6 +108,7 @@ def view_source(
     Returns the ``.rrd`` path when one was written, else None.
     """
     src = Path(source)
+    port = VIEWER_PORT if port is None else port
     sink_kwargs: dict[str, Any]
     if rrd is not None:
         sink_kwargs = {"save_path": rrd}
