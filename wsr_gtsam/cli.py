@@ -451,7 +451,8 @@ def view(
     source: Annotated[Path, typer.Argument(help="a log (.mcap / rosbag2) or a result folder")],
     rrd: Annotated[Path | None, typer.Option(help="save to this .rrd instead of a viewer")] = None,
     serve: Annotated[
-        bool, typer.Option(help="serve on 127.0.0.1 for a viewer elsewhere; prints the URL")
+        bool,
+        typer.Option("--serve", help="serve on 127.0.0.1 for a viewer elsewhere; prints the URL"),
     ] = False,
     preset: Annotated[
         str | None, typer.Option(help="for a log: default or paper [default: default]")
@@ -517,9 +518,11 @@ def live(
     topic: Annotated[list[str] | None, typer.Option(metavar="NAME=TOPIC", help=_TOPIC_HELP)] = None,
     out_dir: Annotated[Path | None, typer.Option("--out", help="result folder at the end")] = None,
     rrd: Annotated[Path | None, typer.Option(help="stream to this .rrd file")] = None,
-    spawn: Annotated[bool, typer.Option(help="stream to a spawned Rerun viewer")] = False,
+    spawn: Annotated[
+        bool, typer.Option("--spawn", help="stream to a spawned Rerun viewer")
+    ] = False,
     serve: Annotated[
-        bool, typer.Option(help="serve a Rerun viewer on 127.0.0.1 (prints the URL)")
+        bool, typer.Option("--serve", help="serve a Rerun viewer on 127.0.0.1 (prints the URL)")
     ] = False,
     record: Annotated[Path | None, typer.Option(help="record inputs + outputs to MCAP")] = None,
 ) -> None:
