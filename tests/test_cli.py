@@ -487,3 +487,25 @@ def test_a_log_without_imu_is_said_once(tmp_path: Path, caplog: pytest.LogCaptur
     assert res.exit_code == 0, res.output
     assert res.output.count("no messages on /no_imu") == 1
     assert "no gyro sample within" not in res.output + caplog.text
+
+
+def test_polygon_stages_start_at_the_same_edge() -> None:
+    from tests.fakes import make_shape
+    from wsr_gtsam.pipeline import StageResult, same_start
+
+    c = np.array([[0.0, 0.0], [1.0, 0.0], [1.4, 0.8], [0.5, 1.5], [-0.3, 0.8]])
+    stages = {
+        "measured": StageResult(
+            "measured", None, make_shape(np.roll(c, -2, axis=0) + 0.01, "polygon")
+        ),
+        "ekf": StageResult("ekf", None, make_shape(np.roll(c, -4, axis=0), "polygon")),
+        "optimized": StageResult("optimized", None, make_shape(c, "polygon")),
+    }
+    same_start(stages)
+    for st in stages.values():
+        assert st.shape is not None
+        np.testing.assert_allclose(st.shape.corners, c, atol=0.011)
+        # the per-edge values moved with their edges
+        np.testing.assert_allclose(
+            st.shape.sides_m, np.linalg.norm(np.roll(c, -1, 0) - c, axis=1), atol=0.03
+        )

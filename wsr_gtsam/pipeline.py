@@ -268,9 +268,17 @@ def same_start(stages: dict[str, StageResult]) -> None:
         if k == 0:
             continue
 
-        fields = ("corners", "sides_m", "edge_rms_m", "sides_std_m", "corners_std_m")
-        rolled = {f: np.roll(np.asarray(getattr(sh, f)), -k, axis=0) for f in fields}
-        st.shape = dataclasses.replace(sh, **rolled)
+        def roll(a: FloatArray, k: int = k) -> FloatArray:
+            return np.roll(np.asarray(a), -k, axis=0)
+
+        st.shape = dataclasses.replace(
+            sh,
+            corners=roll(sh.corners),
+            sides_m=roll(sh.sides_m),
+            edge_rms_m=roll(sh.edge_rms_m),
+            sides_std_m=roll(sh.sides_std_m),
+            corners_std_m=roll(sh.corners_std_m),
+        )
 
 
 def optimize_log(

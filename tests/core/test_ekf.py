@@ -305,12 +305,14 @@ def test_no_imu_falls_back_to_the_paper_step(caplog: pytest.LogCaptureFixture) -
     ts = S + np.arange(n, dtype=np.int64) * 33 * MS
     ys = np.cumsum(rng.normal(0, 0.01, (n, 3)), axis=0)
     us = rng.normal(0, 0.2, (n, 2))
-    with caplog.at_level(logging.WARNING):
+    with caplog.at_level(logging.INFO):
         g = run_ekf(GYRO, ts, ys, ts, us)
     p = run_ekf(dataclasses.replace(GYRO, yaw_rate_source="command"), ts, ys, ts, us)
     assert np.allclose(g.poses, p.poses, atol=1e-15)
     assert g.stats.n_gyro_fallback == n - 1
-    assert "EKF yaw rate from the command" in caplog.text
+    # said once, and only as info: with no gyro sample at all the log reader warns instead
+    said = [r for r in caplog.records if "EKF yaw rate from the command" in r.getMessage()]
+    assert [r.levelno for r in said] == [logging.INFO]
 
 
 def test_gyro_config_is_validated() -> None:

@@ -111,7 +111,11 @@ def _extent(
 ) -> tuple[np.ndarray, np.ndarray]:
     """(lo, hi) of (a)–(c): trajectories, windows, and the 1st–99th percentile of the dots."""
     pts = [np.asarray(getattr(estimate, s))[:, :2] for s in STAGES]
-    pts += [np.asarray(sh.corners, dtype=float) for sh in shapes.values() if _is_shape(sh)]
+    pts += [
+        np.asarray(sh.corners, dtype=float)
+        for sh in shapes.values()
+        if sh is not None and not isinstance(sh, str)
+    ]
     if truth_c is not None:
         pts.append(truth_c)
     for xy in stage_dots.values():
