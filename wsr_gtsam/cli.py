@@ -145,7 +145,8 @@ def _config(preset: str | None, config: Path | None) -> Any:
             "drop --preset, or remove that line from the file",
             param_hint="--preset",
         )
-    base = make_preset(preset or in_file or "default")
+    known = in_file if in_file in PRESET_NAMES else None  # else load_config names the file
+    base = make_preset(preset or known or "default")
     return base if config is None else load_config(config, base)
 
 
