@@ -72,6 +72,7 @@ def main() -> None:
     a = ap.parse_args()
     cli = [sys.executable, "-m", "wsr_gtsam.cli"]
     rows: dict[str, list[float]] = {
+        "floor: python -c 'import typer' (s)": [],
         "wsr --help (s)": [],
         "wsr optimize --help (s)": [],
         "write, report.png (s)": [],
@@ -80,6 +81,9 @@ def main() -> None:
     }
     heavy: dict[str, list[str]] = {}
     for _ in range(a.repeats):
+        rows["floor: python -c 'import typer' (s)"].append(
+            _wall([sys.executable, "-c", "import typer"])
+        )
         rows["wsr --help (s)"].append(_wall([*cli, "--help"]))
         rows["wsr optimize --help (s)"].append(_wall([*cli, "optimize", "--help"]))
         with_report = _optimize(True)
@@ -93,7 +97,9 @@ def main() -> None:
         "",
         f"`python -m benchmarks.cli_startup_write --repeats {a.repeats}`, on "
         f"`{LOG.relative_to(ROOT)}` (default preset), {os.cpu_count()} cores; "
-        f"medians (min–max) of {a.repeats} interleaved repeats, each a fresh interpreter.",
+        f"medians (min–max) of {a.repeats} interleaved repeats, each a fresh interpreter; "
+        f"load average at the end {os.getloadavg()[0]:.1f} (the host is shared: compare "
+        "rows with the floor of the same run, not across runs).",
         "",
         "| what | median | min | max |",
         "| --- | --- | --- | --- |",
