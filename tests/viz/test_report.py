@@ -11,7 +11,7 @@ import pytest
 from tests.fakes import make_shape
 from wsr_gtsam.core.estimate import Estimate, Loop
 from wsr_gtsam.errors import ResultError
-from wsr_gtsam.viz.report import REPORT_SIZE_PX, build_report, render_report
+from wsr_gtsam.viz.report import REASON_WIDTH, REPORT_SIZE_PX, build_report, render_report
 
 SHAPE = make_shape(np.array([[-0.1, -0.1], [0.8, -0.1], [0.8, 1.7], [-0.1, 1.7]]))
 
@@ -130,7 +130,7 @@ def test_a_failure_reason_is_wrapped_between_words() -> None:
     shown = title.split("\n")[1:]
     words = set(reason.split()) | {"…"}
     for line in shown:
-        assert len(line) <= 48
+        assert len(line) <= REASON_WIDTH
         assert set(line.split()) <= words, line  # no word cut in two
     assert " ".join(shown).replace(" …", "") in reason
 

@@ -44,7 +44,7 @@ REPORT_SIZE_PX = (int(FIGSIZE_IN[0] * DPI), int(FIGSIZE_IN[1] * DPI))  # (width,
 TICKS = 6  # at most this many labelled ticks per axis: ticks are most of the drawing time
 PNG_COMPRESSION = 3  # zlib level: a fraction of the default's time for a slightly larger file
 MAX_PLOTTED_DOTS = 4000  # per stage and panel: enough to see the frame, cheap to draw
-REASON_WIDTH = 48  # characters per line of a stage's "no window" reason under its title
+REASON_WIDTH = 40  # characters per line of a stage's "no window" reason under its title
 REASON_LINES = 3
 LOOP_COLOR = "#9467bd"
 WINDOW_COLOR = "#ff7f0e"
@@ -100,7 +100,7 @@ def _shape_text(shape: WindowShapeLike | str | None) -> str:
     if isinstance(shape, str):
         return _reason(shape)
     sides = " × ".join(f"{1000 * s:.1f}" for s in np.asarray(shape.sides_m).ravel())
-    return f"{shape.kind}: {sides} mm, rms {1000 * shape.rms_m:.1f} mm"
+    return _reason(f"{shape.kind}: {sides} mm, rms {1000 * shape.rms_m:.1f} mm")
 
 
 def _extent(
