@@ -312,6 +312,164 @@ def live(
         out.print(line, highlight=False)
 
 
+def _ray_option(value: str | None, logs: list[Path]) -> tuple[bool, str | None, list[Path]]:
+    """``--ray`` [ADDRESS]: a value that is a path is a log the option swallowed, not an address."""
+    if value is None:
+        return False, None, logs
+    if value in ("", "local"):
+        return True, None, logs
+    if value != "auto" and ":" not in value and Path(value).exists():
+        return True, None, [Path(value), *logs]
+    return True, value, logs
+
+
+class _BatchProgress:
+    """A bar over logs (done / skipped / failed, rate, ETA) on a terminal; else a line per log."""
+
+    def __init__(self, total: int, enabled: bool) -> None:
+        self.bar: Any = None
+        if enabled:
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                TextColumn,
+                TimeRemainingColumn,
+            )
+
+            self.bar = Progress(
+                TextColumn("batch"), BarColumn(), MofNCompleteColumn(),
+                TextColumn("done {task.fields[done]} skipped {task.fields[skipped]} "
+                           "[red]failed {task.fields[failed]}[/]  {task.fields[rate]}"),
+                TimeRemainingColumn(), console=err, transient=True,
+            )  # fmt: skip
+            self.task = self.bar.add_task(
+                "batch", total=total, done=0, skipped=0, failed=0, rate=""
+            )
+            self.bar.start()
+
+    def __call__(self, rec: Any, counts: Any) -> None:
+        if self.bar is None:
+            what = rec.error if rec.status == "failed" else f"{rec.log} → {rec.folder}"
+            err.print(
+                f"[{counts.finished}/{counts.total}] {rec.status}: {what}",
+                highlight=False, soft_wrap=True,
+            )  # fmt: skip
+            return
+        elapsed = max(time.perf_counter() - counts.started_s, 1e-9)
+        self.bar.update(
+            self.task, completed=counts.finished, done=counts.done, skipped=counts.skipped,
+            failed=counts.failed, rate=f"{60 * counts.finished / elapsed:.1f} logs/min",
+        )  # fmt: skip
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+
+def _print_batch(result: Any) -> None:
+    """The one-screen table: failed logs first, then the others, then where the summary is."""
+    recs = sorted(result.records, key=lambda r: r.status != "failed")
+    room = max(out.height - 10, 5)
+    t = Table(title=f"{len(result.records)} logs", title_justify="left", show_edge=False)
+    name_w = min(max((len(r.name) for r in recs), default=3), 24)
+    for col, width in (("log", name_w), ("status", 7), ("sides mm", 13), ("σ mm", 5),
+                       ("rms mm", 6), ("loops", 5), ("wall s", 6)):  # fmt: skip
+        just = "left" if col in ("log", "status") else "right"
+        t.add_column(col, justify=just, no_wrap=True, min_width=width)  # type: ignore[arg-type]
+    room_w = max(out.width - (name_w + 42) - 3 * 8, 20)
+    t.add_column("error / note", no_wrap=True, overflow="ellipsis", max_width=room_w)
+    for r in recs[:room]:
+        if r.status == "failed":
+            message = (r.error or "").removeprefix(f"{r.log}: ")
+            t.add_row(r.name, "[red]failed[/]", "", "", "", "", "", message)
+            continue
+        sig = r.max_corner_std_m
+        t.add_row(
+            r.name,
+            r.status,
+            "×".join(f"{v * 1000:.1f}" for v in r.sides_m) or "—",
+            "—" if sig is None else f"{sig * 1000:.1f}",
+            "—" if r.rms_m is None else f"{r.rms_m * 1000:.1f}",
+            f"{r.loops_verified}/{r.loops}" if r.loops is not None else "—",
+            "—" if r.wall_s is None else f"{r.wall_s:.1f}",
+            r.error or "",
+        )
+    out.print(t)
+    if len(recs) > room:
+        out.print(f"… {len(recs) - room} more in {result.summary_csv}")
+    rate = 60 * len(result.records) / max(result.wall_s, 1e-9)
+    out.print(
+        f"done {result.count('done')}, skipped {result.count('skipped')}, "
+        f"failed {result.count('failed')} in {result.wall_s:.1f} s ({rate:.1f} logs/min, "
+        f"{result.executor}, {result.jobs} jobs); summary: {result.summary_csv}, "
+        f"{result.summary_parquet}, {result.summary_png}",
+        highlight=False,
+    )
+    if result.interrupted:
+        err.print("interrupted: run the same command again to finish the rest")
+
+
+@app.command()
+@_errors
+def batch(
+    logs: Annotated[
+        list[Path], typer.Argument(help="logs: files, rosbag2 folders, folders searched, globs")
+    ],
+    out_dir: Annotated[Path, typer.Option("--out", help="output folder: one folder per log")],
+    preset: Annotated[str, typer.Option(help="default (frame-aware) or paper")] = "default",
+    config: Annotated[Path | None, typer.Option(help="TOML file over the preset")] = None,
+    topic: Annotated[
+        list[str] | None, typer.Option(help="remap a topic: NAME=TOPIC (repeatable)")
+    ] = None,
+    solver: Annotated[
+        str | None, typer.Option(help="isam2, lm or plain (the paper's pose adjustment)")
+    ] = None,
+    jobs: Annotated[int | None, typer.Option(min=1, help="workers (default: the cores)")] = None,
+    ray: Annotated[
+        str | None,
+        typer.Option(
+            "--ray",
+            is_flag=False,
+            flag_value="local",
+            metavar="[ADDRESS]",
+            help="run on Ray: alone a local Ray, with ADDRESS (auto, host:port) join one",
+        ),
+    ] = None,
+    log_timeout: Annotated[
+        float | None, typer.Option("--log-timeout", min=0, help="give up on a log after S s")
+    ] = None,
+    report: Annotated[bool, typer.Option(help="write report.png per log")] = True,
+) -> None:
+    """Re-optimise many logs (resumable); write a folder per log and summary.csv/.parquet/.png."""
+    import dataclasses
+
+    from wsr_gtsam.batch import find_logs, run_batch
+    from wsr_gtsam.pipeline import remap_topics
+
+    cfg = _config(preset, config)
+    if topic:
+        cfg = dataclasses.replace(cfg, topics=remap_topics(cfg.topics, topic))
+    if solver is not None and solver not in ("isam2", "lm", "plain"):
+        raise typer.BadParameter(f"{solver!r}: choose isam2, lm or plain", param_hint="--solver")
+    use_ray, address, logs = _ray_option(ray, list(logs))
+    n = len(find_logs(logs, exclude=out_dir))
+    progress = _BatchProgress(n, enabled=err.is_terminal)
+    try:
+        result = run_batch(
+            logs, cfg, out_dir=out_dir, jobs=jobs, executor="ray" if use_ray else "process",
+            ray_address=address, solver=solver, report=report, log_timeout_s=log_timeout,
+            progress=progress,
+        )  # fmt: skip
+    finally:
+        progress.close()
+    _print_batch(result)
+    if result.interrupted:
+        raise typer.Exit(130)
+    if result.failed:
+        raise typer.Exit(1)
+
+
 def _mount_optional() -> None:
     """Commands whose modules may be absent in a partial install (drivers, live)."""
     try:
