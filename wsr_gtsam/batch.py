@@ -483,6 +483,22 @@ class _Runner:
         raise NotImplementedError
 
 
+def _mp_context() -> multiprocessing.context.BaseContext:
+    """Workers forked from a fresh server that has imported the pipeline once.
+
+    Not plain ``fork``: the calling process may hold threads (a progress bar,
+    GTSAM's pool) that a fork would copy mid-flight. The server is started
+    once per process and reused by later pools.
+    """
+    if "forkserver" not in multiprocessing.get_all_start_methods():  # pragma: no cover
+        return multiprocessing.get_context("spawn")
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(
+        ["wsr_gtsam.pipeline", "wsr_gtsam.io.results", "wsr_gtsam.viz.report"]
+    )
+    return ctx
+
+
 class _PoolRunner(_Runner):
     name = "process"
 
@@ -490,7 +506,7 @@ class _PoolRunner(_Runner):
         self.own = executor is None
         self.pool: cf.Executor = executor or cf.ProcessPoolExecutor(
             max_workers=jobs,
-            mp_context=multiprocessing.get_context("spawn"),
+            mp_context=_mp_context(),
             initializer=_worker_init,
         )
 

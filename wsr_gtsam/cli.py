@@ -312,17 +312,6 @@ def live(
         out.print(line, highlight=False)
 
 
-def _ray_option(value: str | None, logs: list[Path]) -> tuple[bool, str | None, list[Path]]:
-    """``--ray`` [ADDRESS]: a value that is a path is a log the option swallowed, not an address."""
-    if value is None:
-        return False, None, logs
-    if value in ("", "local"):
-        return True, None, logs
-    if value != "auto" and ":" not in value and Path(value).exists():
-        return True, None, [Path(value), *logs]
-    return True, value, logs
-
-
 class _BatchProgress:
     """A bar over logs (done / skipped / failed, rate, ETA) on a terminal; else a line per log."""
 
@@ -427,13 +416,12 @@ def batch(
     ] = None,
     jobs: Annotated[int | None, typer.Option(min=1, help="workers (default: the cores)")] = None,
     ray: Annotated[
+        bool, typer.Option("--ray", help="run on Ray (a local one unless --ray-address)")
+    ] = False,
+    ray_address: Annotated[
         str | None,
         typer.Option(
-            "--ray",
-            is_flag=False,
-            flag_value="local",
-            metavar="[ADDRESS]",
-            help="run on Ray: alone a local Ray, with ADDRESS (auto, host:port) join one",
+            "--ray-address", metavar="ADDRESS", help="join this Ray cluster (auto, host:port)"
         ),
     ] = None,
     log_timeout: Annotated[
@@ -452,13 +440,13 @@ def batch(
         cfg = dataclasses.replace(cfg, topics=remap_topics(cfg.topics, topic))
     if solver is not None and solver not in ("isam2", "lm", "plain"):
         raise typer.BadParameter(f"{solver!r}: choose isam2, lm or plain", param_hint="--solver")
-    use_ray, address, logs = _ray_option(ray, list(logs))
+    use_ray = ray or ray_address is not None
     n = len(find_logs(logs, exclude=out_dir))
     progress = _BatchProgress(n, enabled=err.is_terminal)
     try:
         result = run_batch(
             logs, cfg, out_dir=out_dir, jobs=jobs, executor="ray" if use_ray else "process",
-            ray_address=address, solver=solver, report=report, log_timeout_s=log_timeout,
+            ray_address=ray_address, solver=solver, report=report, log_timeout_s=log_timeout,
             progress=progress,
         )  # fmt: skip
     finally:
