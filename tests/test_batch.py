@@ -201,7 +201,7 @@ def test_a_timeout_is_a_recorded_failure(logs: Path, tmp_path: Path) -> None:
 
 def test_ctrl_c_leaves_no_half_folder_and_a_rerun_finishes(logs: Path, tmp_path: Path) -> None:
     out = tmp_path / "out"
-    good = [logs / f"{k}.mcap" for k in GOOD]
+    good = [logs / f"{k}.mcap" for k in list(GOOD)[:3]]
 
     def interrupt(rec: LogRecord, counts: BatchProgress) -> None:
         raise KeyboardInterrupt

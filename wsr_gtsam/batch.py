@@ -457,9 +457,10 @@ def record_from_folder(folder: Path, log_path: str, name: str, status: Status) -
 # --------------------------------------------------------------------------- executors
 
 
-def _worker_init() -> None:
-    """Pool workers ignore Ctrl-C: the driver decides what stops and cleans up."""
+def _worker_init(level: int) -> None:
+    """Pool workers ignore Ctrl-C (the driver decides what stops) and log like the driver."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
 
 
 class _Runner:
@@ -508,6 +509,7 @@ class _PoolRunner(_Runner):
             max_workers=jobs,
             mp_context=_mp_context(),
             initializer=_worker_init,
+            initargs=(logging.getLogger().getEffectiveLevel(),),
         )
 
     def submit(self, task: LogTask) -> Any:
@@ -861,7 +863,8 @@ def render_overview(path: Path, records: Sequence[LogRecord]) -> Path:
     ]  # fmt: skip
     half = 0.55 * (max(spans) if spans else 1.0)
     sigmas = [r.max_corner_std_m * 1e3 for r in ordered if r.max_corner_std_m is not None]
-    norm = colors.Normalize(vmin=0.0, vmax=max(sigmas) if sigmas else 1.0)
+    lo, hi = (min(sigmas), max(sigmas)) if sigmas else (0.0, 1.0)
+    norm = colors.Normalize(vmin=lo if hi > lo else 0.0, vmax=hi if hi > 0 else 1.0)
     cmap = matplotlib.colormaps["viridis"]
     fontsize = max(4.0, min(7.0, 7.0 * cell / 2.0))
     for ax in axes.flat:
@@ -885,7 +888,7 @@ def render_overview(path: Path, records: Sequence[LogRecord]) -> Path:
             ax.set_title(f"{r.name}\n{sides} mm", fontsize=fontsize)
         else:
             ax.set_facecolor("#fde0dd")
-            text = (r.error or r.status)[:60]
+            text = (r.error or r.status).removeprefix(f"{r.log}: ")[:60]
             ax.text(0, 0, "\n".join(_wrap(text, 20)), ha="center", va="center",
                     fontsize=fontsize * 0.8, color="darkred")  # fmt: skip
             ax.set_title(f"{r.name}\n{r.status}", fontsize=fontsize, color="darkred")
