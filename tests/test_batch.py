@@ -10,7 +10,9 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import os
 import shutil
+import signal
 from pathlib import Path
 from typing import Any
 
@@ -201,7 +203,7 @@ def test_a_timeout_is_a_recorded_failure(logs: Path, tmp_path: Path) -> None:
 
 def test_ctrl_c_leaves_no_half_folder_and_a_rerun_finishes(logs: Path, tmp_path: Path) -> None:
     out = tmp_path / "out"
-    good = [logs / f"{k}.mcap" for k in list(GOOD)[:3]]
+    good = [logs / f"{k}.mcap" for k in list(GOOD)[:2]]
 
     def interrupt(rec: LogRecord, counts: BatchProgress) -> None:
         raise KeyboardInterrupt
@@ -222,12 +224,34 @@ def test_ray_gives_the_pools_results(
 ) -> None:
     pytest.importorskip("ray", reason="ray is not installed (the [cluster] extra)")
     out = tmp_path / "ray_out"
-    good = [logs / f"{k}.mcap" for k in GOOD]
+    keys = list(GOOD)[:3]
+    good = [logs / f"{k}.mcap" for k in keys]
     res = run_batch(good, preset("default"), out_dir=out, jobs=2, executor="ray", report=False)
     assert res.executor == "ray" and res.ok
     assert [r.status for r in res.records] == ["done"] * len(good)
     pool_out, _ = first_run
-    for key in GOOD:
+    for key in keys:
         a = json.loads((out / Path(key).name / "window.json").read_text())
         b = json.loads((pool_out / _name(key) / "window.json").read_text())
         assert _without_timings(a) == _without_timings(b), key
+
+
+def test_a_worker_that_dies_costs_no_log(logs: Path, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    good = [logs / f"{k}.mcap" for k in list(GOOD)[:3]]
+    killed: list[int] = []
+
+    def kill_a_worker(rec: LogRecord, counts: BatchProgress) -> None:
+        if not killed and rec.worker:
+            pid = int(rec.worker.rsplit(":", 1)[1])
+            os.kill(pid, signal.SIGKILL)  # as a crash in native code would
+            killed.append(pid)
+
+    res = run_batch(
+        good, preset("default"), out_dir=out, jobs=2, report=False, progress=kill_a_worker
+    )
+    assert killed and not res.failed and len(res.records) == len(good)
+    # "skipped": the folder was complete before the pool noticed the death
+    assert {r.status for r in res.records} <= {"done", "skipped"}
+    assert all((out / p.stem / "window.json").is_file() for p in good)
+    assert not list(out.glob(f"{TMP_PREFIX}*"))

@@ -112,6 +112,7 @@ class LogRecord:
     mount_rotation_rad: list[float | None] = field(default_factory=list)
     timings_s: dict[str, float] = field(default_factory=dict)
     wall_s: float | None = None  # the task that made the result (not this run's, when skipped)
+    cpu_s: float | None = None  # CPU time (user + system) of that task
     peak_rss_mb: float | None = None  # peak resident memory of the worker process so far
     worker: str | None = None  # host:pid that made the result
 
@@ -294,7 +295,7 @@ class LogTimeout(BaseException):
 
 def run_task(task: LogTask) -> LogRecord:
     """Do one log (in a worker process): skip, or optimise and install its folder atomically."""
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     final = Path(task.out_root) / task.name
     rec = LogRecord(log=task.log, name=task.name, folder=str(final), status="failed")
     with _alarm(task.timeout_s):
@@ -311,7 +312,7 @@ def run_task(task: LogTask) -> LogRecord:
                 rec = record_from_folder(final, task.log, task.name, status="skipped")
                 rec.content_hash = digest
                 return rec
-            timings = _optimize_into(task, final, digest, t0)
+            timings = _optimize_into(task, final, digest, t0, c0)
             rec = record_from_folder(final, task.log, task.name, status="done")
             rec.timings_s = timings
             return rec
@@ -323,18 +324,21 @@ def run_task(task: LogTask) -> LogRecord:
             log.exception("%s: internal error", task.log)
             rec.error = _one_line(f"internal error: {type(exc).__name__}: {exc}", task.log)
     rec.wall_s = time.perf_counter() - t0
+    rec.cpu_s = time.process_time() - c0
     rec.peak_rss_mb = _peak_rss_mb()
     rec.worker = _worker_id()
     return rec
 
 
-def _optimize_into(task: LogTask, final: Path, digest: str, t0: float) -> dict[str, float]:
+def _optimize_into(
+    task: LogTask, final: Path, digest: str, t0: float, c0: float
+) -> dict[str, float]:
     """optimize_log into a temporary folder, then rename it over ``final``."""
     from wsr_gtsam.pipeline import optimize_log
 
     if final.exists() and not (final / MARKER).is_file():
         raise ResultError(f"{final}: exists and is not a wsr batch result; move it away")
-    tmp = Path(tempfile.mkdtemp(prefix=f"{TMP_PREFIX}{task.token}-", dir=task.out_root))
+    tmp = Path(tempfile.mkdtemp(prefix=_tmp_prefix(task), dir=task.out_root))
     try:
         stage = tmp / "result"
         result = optimize_log(
@@ -347,6 +351,7 @@ def _optimize_into(task: LogTask, final: Path, digest: str, t0: float) -> dict[s
             "code_version": task.code_version,
             "timings_s": result.timings_s,
             "wall_s": time.perf_counter() - t0,
+            "cpu_s": time.process_time() - c0,
             "peak_rss_mb": _peak_rss_mb(),
             "worker": _worker_id(),
             "finished_unix_s": time.time(),
@@ -359,6 +364,15 @@ def _optimize_into(task: LogTask, final: Path, digest: str, t0: float) -> dict[s
         return dict(result.timings_s)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _tmp_prefix(task: LogTask) -> str:
+    """``.wsr-batch-<run>-<log tag>-``: a folder left by a dead worker names its log."""
+    return f"{TMP_PREFIX}{task.token}-{_tag(task.name)}-"
+
+
+def _tag(name: str) -> str:
+    return hashlib.sha256(name.encode()).hexdigest()[:10]
 
 
 @contextlib.contextmanager
@@ -417,6 +431,7 @@ def record_from_folder(folder: Path, log_path: str, name: str, status: Status) -
     rec.content_hash = marker.get("content_hash")
     rec.timings_s = {k: float(v) for k, v in (marker.get("timings_s") or {}).items()}
     rec.wall_s = marker.get("wall_s")
+    rec.cpu_s = marker.get("cpu_s")
     rec.peak_rss_mb = marker.get("peak_rss_mb")
     rec.worker = marker.get("worker")
     shape = doc.get("shape") or {}
@@ -471,7 +486,7 @@ class _Runner:
     def submit(self, task: LogTask) -> Any:  # pragma: no cover - interface
         raise NotImplementedError
 
-    def wait(self, handles: Sequence[Any], timeout: float) -> list[Any]:  # pragma: no cover
+    def wait(self, handles: Sequence[Any], timeout: float | None) -> list[Any]:  # pragma: no cover
         raise NotImplementedError
 
     def result(self, handle: Any) -> LogRecord:  # pragma: no cover
@@ -482,6 +497,10 @@ class _Runner:
 
     def close(self) -> None:  # pragma: no cover
         raise NotImplementedError
+
+    def restart(self) -> bool:
+        """Replace a pool that lost a worker; False where that is not ours to do."""
+        return False
 
 
 def _mp_context() -> multiprocessing.context.BaseContext:
@@ -495,7 +514,7 @@ def _mp_context() -> multiprocessing.context.BaseContext:
         return multiprocessing.get_context("spawn")
     ctx = multiprocessing.get_context("forkserver")
     ctx.set_forkserver_preload(
-        ["wsr_gtsam.pipeline", "wsr_gtsam.io.results", "wsr_gtsam.viz.report"]
+        ["wsr_gtsam.batch", "wsr_gtsam.pipeline", "wsr_gtsam.io.results", "wsr_gtsam.viz.report"]
     )
     return ctx
 
@@ -515,7 +534,7 @@ class _PoolRunner(_Runner):
     def submit(self, task: LogTask) -> Any:
         return self.pool.submit(run_task, task)
 
-    def wait(self, handles: Sequence[Any], timeout: float) -> list[Any]:
+    def wait(self, handles: Sequence[Any], timeout: float | None) -> list[Any]:
         done, _ = cf.wait(handles, timeout=timeout, return_when=cf.FIRST_COMPLETED)
         return list(done)
 
@@ -536,6 +555,19 @@ class _PoolRunner(_Runner):
     def close(self) -> None:
         if self.own:
             self.pool.shutdown(wait=True)
+
+    def restart(self) -> bool:
+        if not self.own:
+            return False
+        jobs = getattr(self.pool, "_max_workers", 1)
+        self.pool.shutdown(wait=True, cancel_futures=True)
+        self.pool = cf.ProcessPoolExecutor(
+            max_workers=jobs,
+            mp_context=_mp_context(),
+            initializer=_worker_init,
+            initargs=(logging.getLogger().getEffectiveLevel(),),
+        )
+        return True
 
 
 class _RayRunner(_Runner):
@@ -567,7 +599,7 @@ class _RayRunner(_Runner):
     def submit(self, task: LogTask) -> Any:
         return self.remote.remote(task)
 
-    def wait(self, handles: Sequence[Any], timeout: float) -> list[Any]:
+    def wait(self, handles: Sequence[Any], timeout: float | None) -> list[Any]:
         done, _ = self.ray.wait(
             list(handles), num_returns=len(handles), timeout=timeout, fetch_local=True
         )
@@ -608,8 +640,8 @@ def run_batch(
     """Re-optimise many logs into ``out_dir/<name>/`` and write the summary files.
 
     ``logs`` are as for :func:`find_logs`. ``executor`` is ``"process"`` (a
-    spawn-context ``ProcessPoolExecutor`` of ``jobs`` workers; default: the
-    usable cores), ``"ray"`` (``ray_address`` None starts a local Ray of
+    ``ProcessPoolExecutor`` of ``jobs`` workers, default the usable cores,
+    replaced when a worker dies), ``"ray"`` (``ray_address`` None starts a local Ray of
     ``jobs`` CPUs, else joins that cluster) or any ``concurrent.futures``
     executor. A failing log becomes a ``failed`` record and the batch goes
     on. Ctrl-C stops the workers, removes their temporary folders, writes the
@@ -659,16 +691,15 @@ def run_batch(
         records: list[LogRecord] = []
         interrupted = False
         pending: dict[Any, LogTask] = {}
+
+        def emit(rec: LogRecord) -> None:
+            records.append(rec)
+            _count(counts, rec)
+            if progress is not None:
+                progress(rec, counts)
+
         try:
-            pending = {runner.submit(t): t for t in tasks}
-            while pending:
-                for h in runner.wait(list(pending), timeout=0.5):
-                    task = pending.pop(h)
-                    rec = _collect(runner, h, task)
-                    records.append(rec)
-                    _count(counts, rec)
-                    if progress is not None:
-                        progress(rec, counts)
+            _drive(runner, tasks, pending, out, token, emit)
         except KeyboardInterrupt:
             interrupted = True
             log.warning("interrupted: stopping %d unfinished log(s)", len(pending))
@@ -692,20 +723,88 @@ def run_batch(
     return result
 
 
-def _collect(runner: _Runner, handle: Any, task: LogTask) -> LogRecord:
-    """The record of a finished task; a worker that died becomes a failed record."""
+def _drive(
+    runner: _Runner,
+    tasks: Sequence[LogTask],
+    pending: dict[Any, LogTask],
+    out: Path,
+    token: str,
+    emit: Callable[[LogRecord], None],
+) -> None:
+    """Run every task, handing each record to ``emit``; survive pool workers that die.
+
+    A pool whose worker dies fails every unfinished future. Then the pool is
+    replaced, the logs that were being optimised at the time (their temporary
+    folders are left behind) are rerun one at a time, so a log that kills its
+    worker is found and recorded, and the rest are resubmitted.
+    """
+    queue = list(tasks)
+    breaks: dict[str, int] = {}
+    while queue:
+        pending.clear()
+        pending.update({runner.submit(t): t for t in queue})
+        broken: list[LogTask] = []
+        while pending:
+            for h in runner.wait(list(pending), timeout=0.5):
+                task = pending.pop(h)
+                rec = _collect(runner, h, task)
+                if rec is None:
+                    broken.append(task)
+                else:
+                    emit(rec)
+        if not broken:
+            return
+        if not runner.restart():
+            for t in broken:
+                emit(_failed(t, "a worker process died; the executor cannot be restarted"))
+            return
+        left = _left_behind(out, token)
+        for t in broken:
+            breaks[t.name] = breaks.get(t.name, 0) + 1
+        suspects = [t for t in broken if _tag(t.name) in left or breaks[t.name] >= 3]
+        log.warning(
+            "a worker process died: rerunning %d log(s) one at a time, %d more after",
+            len(suspects), len(broken) - len(suspects),
+        )  # fmt: skip
+        for t in suspects:
+            h = runner.submit(t)
+            pending[h] = t
+            runner.wait([h], timeout=None)
+            del pending[h]
+            rec = _collect(runner, h, t)
+            if rec is None:
+                _left_behind(out, token)
+                runner.restart()
+                rec = _failed(t, "the worker process died on this log (a crash or out of memory)")
+            emit(rec)
+        queue = [t for t in broken if t not in suspects]
+
+
+def _left_behind(out: Path, token: str) -> set[str]:
+    """Tags of the logs whose temporary folders a dead worker left (the folders are removed)."""
+    names = set()
+    for tmp in out.glob(f"{TMP_PREFIX}{token}-*"):
+        tag = tmp.name.removeprefix(f"{TMP_PREFIX}{token}-").split("-", 1)[0]
+        names.add(tag)
+        shutil.rmtree(tmp, ignore_errors=True)
+    return names
+
+
+def _failed(task: LogTask, why: str) -> LogRecord:
+    log.error("%s: %s", task.log, why)
+    folder = str(Path(task.out_root) / task.name)
+    return LogRecord(task.log, task.name, folder, "failed", error=f"{task.log}: {why}")
+
+
+def _collect(runner: _Runner, handle: Any, task: LogTask) -> LogRecord | None:
+    """The record of a finished task; None when a pool lost a worker under it."""
     try:
         return runner.result(handle)
+    except cf.process.BrokenProcessPool:
+        return None
     except Exception as exc:
         msg = " ".join(str(exc).split())[:200]
-        log.error("%s: worker failed: %s", task.log, msg)
-        return LogRecord(
-            log=task.log,
-            name=task.name,
-            folder=str(Path(task.out_root) / task.name),
-            status="failed",
-            error=f"{task.log}: worker failed ({type(exc).__name__}: {msg})",
-        )
+        return _failed(task, f"worker failed ({type(exc).__name__}: {msg})")
 
 
 def _count(counts: BatchProgress, rec: LogRecord) -> None:
@@ -758,7 +857,7 @@ SUMMARY_COLUMNS: tuple[str, ...] = (
     "distance_scale", "turn_scale", "curvature_per_m", "gyro_scale", "mount_lateral_m",
     "mount_rotation_rad",
     *(f"t_{k}_s" for k in TIMING_KEYS),
-    "wall_s", "peak_rss_mb", "worker",
+    "wall_s", "cpu_s", "peak_rss_mb", "worker",
 )  # fmt: skip
 """summary.csv / summary.parquet columns, in order (lists are JSON text in the CSV)."""
 _LIST_COLUMNS = {
