@@ -66,6 +66,8 @@ class Run:
     same_as_baseline: str = ""
     note: str = ""
     stage_s: dict[str, float] = field(default_factory=dict)
+    cpu_per_log_s: float | None = None
+    load: tuple[float, float] | None = None  # 1-minute load average before and after
 
     @property
     def per_min(self) -> float:
@@ -102,6 +104,8 @@ def _compare(out: Path, baseline: Path, logs: Sequence[Path]) -> str:
 
 def run_sequential(logs: Sequence[Path], out: Path) -> Run:
     """One ``wsr optimize`` process per log, one after the other."""
+    load0 = os.getloadavg()[0]
+    ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     for p in logs:
         subprocess.run(
@@ -110,8 +114,11 @@ def run_sequential(logs: Sequence[Path], out: Path) -> Run:
             check=True, stdout=subprocess.DEVNULL, cwd=ROOT,
         )  # fmt: skip
     wall = time.perf_counter() - t0
-    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
-    return Run("`wsr optimize`, one process at a time", 1, wall, len(logs), peak)
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (ru.ru_utime - ru0.ru_utime + ru.ru_stime - ru0.ru_stime) / len(logs)
+    run = Run("`wsr optimize`, one process at a time", 1, wall, len(logs), ru.ru_maxrss / 1024.0)
+    run.cpu_per_log_s, run.load = cpu, (load0, os.getloadavg()[0])
+    return run
 
 
 def _batch_run(label: str, res: BatchResult, n: int) -> Run:
@@ -123,6 +130,7 @@ def _batch_run(label: str, res: BatchResult, n: int) -> Run:
         for k, v in r.timings_s.items():
             stages.setdefault(k, []).append(v)
     failed = res.count("failed")
+    cpus = [r.cpu_s for r in res.records if r.cpu_s is not None]
     return Run(
         label,
         res.jobs,
@@ -131,12 +139,16 @@ def _batch_run(label: str, res: BatchResult, n: int) -> Run:
         max(peaks.values()) if peaks else None,
         note=f"{failed} failed" if failed else "",
         stage_s={k: sum(v) / len(v) for k, v in stages.items()},
+        cpu_per_log_s=sum(cpus) / len(cpus) if cpus else None,
     )
 
 
 def run_pool(logs: Sequence[Path], out: Path, jobs: int, label: str) -> Run:
+    load0 = os.getloadavg()[0]
     res = run_batch(logs, preset("default"), out_dir=out, jobs=jobs)
-    return _batch_run(label, res, len(logs))
+    run = _batch_run(label, res, len(logs))
+    run.load = (load0, os.getloadavg()[0])
+    return run
 
 
 def run_ray(logs: Sequence[Path], out: Path, jobs: int) -> tuple[Run, float]:
@@ -145,11 +157,13 @@ def run_ray(logs: Sequence[Path], out: Path, jobs: int) -> tuple[Run, float]:
     t0 = time.perf_counter()
     ray.init(num_cpus=jobs, include_dashboard=False, log_to_driver=False)
     init_s = time.perf_counter() - t0
+    load0 = os.getloadavg()[0]
     try:
         res = run_batch(logs, preset("default"), out_dir=out, jobs=jobs, executor="ray")
     finally:
         ray.shutdown()
     run = _batch_run(f"`run_batch`, Ray local ({jobs} CPUs, started before)", res, len(logs))
+    run.load = (load0, os.getloadavg()[0])
     return run, init_s
 
 
@@ -197,16 +211,33 @@ def render(
         "baseline's, timings aside. Peak memory: the largest peak resident set of any one "
         "worker process (the baseline: of any one `wsr optimize` process).",
         "",
-        "| run | workers | wall s | logs/min | × baseline | peak MB per worker | same | note |",
-        "| --- | ---: | ---: | ---: | ---: | ---: | --- | --- |",
+        "`CPU s/log`: user + system time of the task (the baseline: of the whole process, "
+        "interpreter start and imports included); `load`: the machine's 1-minute load "
+        "average before → after the row, the measure of how much of the 2 cores the row "
+        "really had.",
+        "",
+        "| run | workers | wall s | logs/min | × baseline | CPU s/log | peak MB per worker "
+        "| same | load | note |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- | --- | --- |",
     ]
     for r in [*runs, resume]:
         peak = "—" if r.peak_worker_mb is None else f"{r.peak_worker_mb:.0f}"
+        cpu = "—" if r.cpu_per_log_s is None else f"{r.cpu_per_log_s:.2f}"
+        load = "—" if r.load is None else f"{r.load[0]:.1f} → {r.load[1]:.1f}"
         lines.append(
             f"| {r.label} | {r.workers} | {r.wall_s:.1f} | {r.per_min:.1f} | "
-            f"{r.per_min / base.per_min:.2f} | {peak} | {r.same_as_baseline} | {r.note} |"
+            f"{r.per_min / base.per_min:.2f} | {cpu} | {peak} | {r.same_as_baseline} | "
+            f"{load} | {r.note} |"
         )
     lines.append("")
+    if pool2 is not None and pool2.cpu_per_log_s and base.cpu_per_log_s:
+        lines += [
+            f"At these CPU costs an idle machine would bound the 2-worker pool at "
+            f"{2 * 60 / pool2.cpu_per_log_s:.0f} logs/min and the one-process-per-log "
+            f"baseline at {60 / base.cpu_per_log_s:.0f} (one core, interpreter start and "
+            "imports paid per log).",
+            "",
+        ]
     if ray_run is not None and pool2 is not None:
         per_task = (ray_run.wall_s - pool2.wall_s) / n
         lines += [
@@ -219,14 +250,15 @@ def render(
             "",
         ]
     st = real.stage_s
-    t_real = real.wall_s
+    t_real = real.cpu_per_log_s or real.wall_s
     index_s, decode_s, n_rec = decode
     mb = RECORDING.stat().st_size / 1e6
     lines += [
         "## One real-sized log",
         "",
         f"`recordings/paper_900x1800.mcap` ({mb:.1f} MB, 179 s of driving, 3 laps) on one "
-        f"worker: {t_real:.1f} s for the task (hash, optimise, write), of which "
+        f"worker: {real.wall_s:.1f} s wall, {t_real:.1f} s CPU for the task (hash, "
+        "optimise, write); stage wall times "
         + ", ".join(f"{k} {v:.2f} s" for k, v in st.items())
         + f". A decode-only pass: read + index {index_s:.2f} s, decode {n_rec} records "
         f"{decode_s:.2f} s.",
@@ -310,6 +342,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             runs[-1].same_as_baseline = _compare(out, base_dir, logs)
         resume = run_pool(logs, root / "pool2", 2, "`run_batch`, pool of 2, all done (skips)")
         resume.same_as_baseline = _compare(root / "pool2", base_dir, logs)
+        # a skipped record carries the costs of the task that made the folder, not its own
+        resume.cpu_per_log_s = resume.peak_worker_mb = None
         ray_init_s = None
         try:
             import ray  # noqa: F401
