@@ -245,8 +245,13 @@ def render(
             f"{ray_init_s:.1f} s (paid once per `--ray` run that starts one); with it "
             f"running, Ray's batch took {ray_run.wall_s - pool2.wall_s:+.1f} s against the "
             f"pool's ({per_task * 1000:+.0f} ms per log, "
-            f"{100 * (ray_run.wall_s / pool2.wall_s - 1):+.0f} %). A pool's own start "
-            "(a forkserver that imports the pipeline once) is inside its rows.",
+            f"{100 * (ray_run.wall_s / pool2.wall_s - 1):+.0f} %), a worker held "
+            f"{(ray_run.peak_worker_mb or 0) - (pool2.peak_worker_mb or 0):+.0f} MB more and "
+            f"a task used {ray_run.cpu_per_log_s or 0:.2f} against "
+            f"{pool2.cpu_per_log_s or 0:.2f} CPU s. When the load average is several times "
+            "the cores, the wall-time difference is inside the noise of this machine; the "
+            "start, the memory and the CPU per task are Ray's measurable costs. A pool's own "
+            "start (a forkserver that imports the pipeline once) is inside its rows.",
             "",
         ]
     st = real.stage_s
@@ -284,16 +289,27 @@ def _paper_scaling(
     if ray_run is not None and pool2 is not None:
         per_task = max((ray_run.wall_s - pool2.wall_s) / n * pool2.workers, 0.0)
     cpu_h = n_logs * t_log / 3600
-    solve = sum(stages.get(k, 0.0) for k in ("solve", "window_graph", "shape"))
-    write = stages.get("write", 0.0)
+    total = sum(stages.values()) or 1.0
+    share = {
+        "reading and indexing the file": stages.get("index", 0.0) / total,
+        "decoding and the estimator pass (EKF, keyframes, loops, iSAM2)": stages.get(
+            "read_and_estimate", 0.0
+        )
+        / total,
+        "the final solve, the window graph and the fits": sum(
+            stages.get(k, 0.0) for k in ("solve", "window_graph", "shape")
+        )
+        / total,
+        "writing the folder (report.png most of it)": stages.get("write", 0.0) / total,
+    }
     rows = [
-        f"Per log, from the row above: {t_log:.1f} core-seconds, {mb:.1f} MB read; of it "
-        f"decode (read, index, decode) {decode_s:.1f} s, the estimator pass "
-        f"{stages.get('read_and_estimate', 0.0) - (decode_s - stages.get('index', 0.0)):.1f} s "
-        f"on top, the solves and fits {solve:.1f} s, writing the folder (report.png most of "
-        f"it) {write:.1f} s. 10,000 such logs are {cpu_h:.0f} core-hours and "
-        f"{n_logs * mb / 1000:.0f} GB of reads. Nodes of {cores} cores, one task per core, "
-        "no memory limit in sight (a worker peaks at a few hundred MB, above):",
+        f"Per log, from the row above: {t_log:.1f} CPU seconds and {mb:.1f} MB read. Its "
+        "stages, as shares of the task's wall time: "
+        + "; ".join(f"{k} {100 * v:.0f} %" for k, v in share.items())
+        + f"; decode alone (the decode-only pass) is {decode_s:.2f} s wall, a small part. "
+        f"10,000 such logs are {cpu_h:.0f} CPU hours and {n_logs * mb / 1000:.0f} GB of "
+        f"reads. Nodes of {cores} cores, one task per core (memory is not the limit: a "
+        "worker peaks at a few hundred MB, above), Ray's measured per-task cost added:",
         "",
         "| nodes N | cores | compute h | read rate needed MB/s |",
         "| ---: | ---: | ---: | ---: |",
@@ -305,8 +321,11 @@ def _paper_scaling(
     rows += [
         "",
         "Where it bottlenecks, in order: (1) **the solve side is CPU in Python** — the "
-        "estimator pass and the window graph are single-threaded per log, so throughput is "
-        "linear in cores, as the pool rows show until the cores run out; (2) **storage "
+        "estimator pass and the window graph are single-threaded per log and logs are "
+        "independent, so throughput grows with the cores that are really free (this run "
+        "cannot show it: its load average was several times its 2 cores, so the 2-worker "
+        "rows did not get 2 cores; the CPU-time bound above is the better guide); (2) "
+        "**storage "
         f"reads** only when the cluster reads faster than the shared file system serves: "
         f"each core wants ≈ {mb / t_log:.1f} MB/s, so a 1 GB/s file system carries about "
         f"{1000 / (mb / t_log):.0f} cores before reads dominate, and every log is read twice "
