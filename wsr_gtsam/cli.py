@@ -312,6 +312,22 @@ def live(
         out.print(line, highlight=False)
 
 
+def _optimize_config(
+    preset: str, config: Path | None, topic: list[str] | None, solver: str | None
+) -> Any:
+    """The configuration of ``optimize``/``batch``: preset, TOML, topic remaps; checks --solver."""
+    import dataclasses
+
+    from wsr_gtsam.pipeline import remap_topics
+
+    cfg = _config(preset, config)
+    if topic:
+        cfg = dataclasses.replace(cfg, topics=remap_topics(cfg.topics, topic))
+    if solver is not None and solver not in ("isam2", "lm", "plain"):
+        raise typer.BadParameter(f"{solver!r}: choose isam2, lm or plain", param_hint="--solver")
+    return cfg
+
+
 class _BatchProgress:
     """A bar over logs (done / skipped / failed, rate, ETA) on a terminal; else a line per log."""
 
@@ -430,16 +446,9 @@ def batch(
     report: Annotated[bool, typer.Option(help="write report.png per log")] = True,
 ) -> None:
     """Re-optimise many logs (resumable); write a folder per log and summary.csv/.parquet/.png."""
-    import dataclasses
-
     from wsr_gtsam.batch import find_logs, run_batch
-    from wsr_gtsam.pipeline import remap_topics
 
-    cfg = _config(preset, config)
-    if topic:
-        cfg = dataclasses.replace(cfg, topics=remap_topics(cfg.topics, topic))
-    if solver is not None and solver not in ("isam2", "lm", "plain"):
-        raise typer.BadParameter(f"{solver!r}: choose isam2, lm or plain", param_hint="--solver")
+    cfg = _optimize_config(preset, config, topic, solver)
     use_ray = ray or ray_address is not None
     n = len(find_logs(logs, exclude=out_dir))
     progress = _BatchProgress(n, enabled=err.is_terminal)
