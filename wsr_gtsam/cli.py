@@ -230,6 +230,9 @@ def simulate(
     noise: Annotated[str, typer.Option(help="ideal, paper or harsh")] = "paper",
     scene: Annotated[str, typer.Option(help="lab or facade")] = "lab",
     resolution: Annotated[float | None, typer.Option(help="scan resolution (deg)")] = None,
+    world: Annotated[
+        str, typer.Option(help="default, or random: world SEED of the seeded world family")
+    ] = "default",
 ) -> None:
     """Simulate laps along a window frame and write an MCAP log with ground truth."""
     from wsr_gtsam.sim.cli import simulate_command
@@ -237,6 +240,7 @@ def simulate(
     path = simulate_command(
         out_path, seed=seed, window=window, polygon=polygon, laps=laps,
         direction=direction, noise=noise, scene=scene, resolution_deg=resolution,
+        world=world,
     )  # fmt: skip
     out.print(f"wrote {path}")
 

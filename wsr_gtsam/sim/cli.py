@@ -8,7 +8,9 @@ from typing import Annotated
 
 import typer
 
+from wsr_gtsam.errors import ConfigError
 from wsr_gtsam.sim.simulate import sim_config_from_options, simulate, write_simulation
+from wsr_gtsam.sim.worlds import world_config
 
 log = logging.getLogger(__name__)
 
@@ -26,17 +28,33 @@ def simulate_command(
     noise: str = "paper",
     scene: str = "lab",
     resolution_deg: float | None = None,
+    world: str = "default",
 ) -> Path:
-    """The body of ``wsr simulate``: build the config, simulate, write ``out``."""
-    cfg = sim_config_from_options(
-        window=window,
-        polygon=polygon,
-        laps=laps,
-        direction=direction,
-        noise=noise,
-        scene=scene,
-        scan_resolution_deg=resolution_deg,
-    )
+    """The body of ``wsr simulate``: build the config, simulate, write ``out``.
+
+    ``world="random"`` draws the window, drive, frame profile, scanner and
+    returns of world ``seed`` of the family in ``wsr_gtsam.sim.worlds``; the
+    shape and scanner options must then be left out.
+    """
+    if world == "random":
+        if window is not None or polygon is not None or resolution_deg is not None:
+            raise ConfigError(
+                "--world random draws the window and the scanner from the seed; "
+                "leave out --window, --polygon and --resolution"
+            )
+        cfg = world_config(seed)
+    elif world == "default":
+        cfg = sim_config_from_options(
+            window=window,
+            polygon=polygon,
+            laps=laps,
+            direction=direction,
+            noise=noise,
+            scene=scene,
+            scan_resolution_deg=resolution_deg,
+        )
+    else:
+        raise ConfigError(f"--world: expected default or random, got {world!r}")
     sim = simulate(cfg, seed=seed)
     path = write_simulation(sim, out)
     log.info("wrote %s: %.1f s, %d records", path, sim.duration_s, len(sim.records))
@@ -60,6 +78,9 @@ def simulate_cli(
     resolution: Annotated[
         float | None, typer.Option(help="scan resolution (deg), 0.45 if not given")
     ] = None,
+    world: Annotated[
+        str, typer.Option(help="default, or random: world SEED of the seeded family")
+    ] = "default",
 ) -> None:
     """Simulate laps along a window frame and write OUT as MCAP."""
     path = simulate_command(
@@ -72,5 +93,6 @@ def simulate_cli(
         noise=noise,
         scene=scene,
         resolution_deg=resolution,
+        world=world,
     )
     typer.echo(str(path))

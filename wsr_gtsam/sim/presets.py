@@ -61,6 +61,10 @@ class NoiseParams:
     glass_return_prob: float = 0.0  # a ray crossing the glass returns from it instead
     angle_jitter_rad: float = 0.0  # std of the true ray angle about its nominal bin
     mount_error_rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)  # true vs nominal mount
+    frame_dropout_prob: float = 0.0  # extra loss of returns from the frame (a dark frame)
+    mixed_pixel_prob: float = 0.0  # a beam straddling two surfaces returns between them
+    beam_width_rad: float = 0.0  # angular width of the beam in the scan plane (mixed pixels)
+    spurious_return_prob: float = 0.0  # a return from something in front (dust, spray, a cable)
     # --- operator (tele-op-like driver watching the robot)
     operator_position_noise_m: float = 0.0  # std of the driver's misjudgement of the position
     operator_heading_noise_rad: float = 0.0  # ... and of the heading

@@ -7,6 +7,12 @@ along its *true* angle (nominal bin + jitter) through the *true* mount (nominal
 blocks the steepest downward rays (they return inside the 0.15 m minimum range,
 which the A2 reports as no return). The glass is invisible except for the rare
 near-normal return.
+
+Beyond the presets' noise the scanner can make the returns of harder worlds:
+mixed pixels (a beam of finite width straddling a depth edge returns a range
+between the two surfaces it covers, as a triangulation or time-of-flight
+sensor averages them), a dark frame that loses more of its returns, and
+spurious returns from something in front of the surface (dust, spray).
 """
 
 from __future__ import annotations
@@ -82,6 +88,50 @@ def _ray_boxes(o: FloatArray, d: FloatArray, boxes: tuple[Box, ...]) -> FloatArr
     return best
 
 
+def _mixed_pixels(
+    scene: Scene,
+    r: FloatArray,
+    a: FloatArray,
+    o: FloatArray,
+    c: FloatArray,
+    s: FloatArray,
+    r_true: FloatArray,
+    noise: NoiseParams,
+    rng: np.random.Generator,
+) -> FloatArray:
+    """Ranges where a drawn share of the beams return a mix over their footprint (odom rays).
+
+    The beam's two edges are cast ``beam_width_rad / 2`` to either side of its
+    centre in the scan plane; where both return, the range is a uniform draw
+    between the two edge ranges (between the two surfaces a beam straddles, or
+    along a surface hit at a grazing angle), placed on the centre ray. Only
+    beams heading down (towards the glass, where the frame is) are drawn.
+    """
+    pick = np.flatnonzero(rng.random(len(r)) < noise.mixed_pixel_prob)
+    frac = rng.random(len(pick))
+    if len(pick) == 0:
+        return r
+    cp, sp = c[pick], s[pick]
+    edges = []
+    for sign in (-0.5, 0.5):
+        a2 = a[pick] + sign * noise.beam_width_rad
+        db = np.column_stack([np.cos(a2), np.sin(a2), np.zeros_like(a2)]) @ r_true.T
+        d2 = np.column_stack(
+            [cp * db[:, 0] - sp * db[:, 1], sp * db[:, 0] + cp * db[:, 1], db[:, 2]]
+        )
+        down = d2[:, 2] < 0
+        e = np.full(len(pick), np.inf)
+        if np.any(down):
+            e[down] = scene.cast(o[pick][down], d2[down])
+        edges.append(e)
+    ra, rb = edges
+    both = np.isfinite(ra) & np.isfinite(rb) & np.isfinite(r[pick])
+    out = r.copy()
+    with np.errstate(invalid="ignore"):
+        out[pick] = np.where(both, ra + frac * (rb - ra), r[pick])
+    return out
+
+
 def simulate_scans(
     scene: Scene,
     t_traj: FloatArray,
@@ -130,7 +180,12 @@ def simulate_scans(
         d = np.column_stack(
             [c * d_base[:, 0] - s * d_base[:, 1], s * d_base[:, 0] + c * d_base[:, 1], d_base[:, 2]]
         )
-        r = scene.cast(o, d)
+        if noise.frame_dropout_prob > 0:
+            r, on_frame = scene.cast_with_source(o, d)
+        else:
+            r = scene.cast(o, d)
+        if noise.mixed_pixel_prob > 0 and noise.beam_width_rad > 0:
+            r = _mixed_pixels(scene, r, a, o, c, s, r_true, noise, rng)
         occluded = t_body < r
         if noise.glass_return_prob > 0:
             cand = rng.random(len(r)) < noise.glass_return_prob
@@ -139,6 +194,12 @@ def simulate_scans(
                 tg[cand] = scene.glass_distance(o[cand], d[cand])
                 use = cand & (tg < r) & ~occluded
                 r = np.where(use, tg, r)
+        if noise.spurious_return_prob > 0:
+            # something in front of the surface: anywhere between the minimum range and it
+            spur = (rng.random(len(r)) < noise.spurious_return_prob) & ~occluded
+            far = np.minimum(np.where(np.isfinite(r), r, params.range_max_m), params.range_max_m)
+            at = params.range_min_m + rng.random(len(r)) * np.maximum(far - params.range_min_m, 0)
+            r = np.where(spur, at, r)
         sigma = noise.range_noise_m + noise.range_noise_frac * np.where(np.isfinite(r), r, 0.0)
         if np.any(sigma > 0):
             r = r + sigma * rng.standard_normal(len(r))
@@ -148,6 +209,8 @@ def simulate_scans(
         bad = occluded | ~np.isfinite(r) | (r < params.range_min_m) | (r > params.range_max_m)
         if noise.dropout_prob > 0:
             bad |= rng.random(len(r)) < noise.dropout_prob
+        if noise.frame_dropout_prob > 0:
+            bad |= on_frame & (rng.random(len(r)) < noise.frame_dropout_prob)
         r32 = np.where(bad, np.inf, r).astype(np.float32).reshape(nb, n)
         for i in range(nb):
             out.append(

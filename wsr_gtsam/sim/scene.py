@@ -2,17 +2,21 @@
 
 Geometry is built in the *window* frame (x, y in the glass plane, z out of the
 glass, glass surface at z = 0) and placed in ``odom`` by the robot's first
-pose: ``Scene.cast`` takes rays in odom 3D. The frame is a profile of height
-``frame_height_m`` and width ``frame_width_m`` running outward from the inner
-outline (the polygon). Beyond it lies either the paper's lab (the window on
-the floor of a room: floor just under the glass, walls, ceiling) or an open
-façade (sky outside, the building's interior behind the glass). The glass
-itself is invisible to ``cast``; ``glass_distance`` says where a ray crosses
-the pane so the scanner can make the occasional glass return.
+pose: ``Scene.cast`` takes rays in odom 3D. The frame is a cross-section, a
+:class:`FrameProfile` polyline in (outward distance from the inner outline,
+height above the glass), swept along the inner outline (the polygon) with
+mitred corners; without a profile it is the box of height ``frame_height_m``
+and width ``frame_width_m``. Beyond it lies either the paper's lab (the window
+on the floor of a room: floor just under the glass, walls, ceiling; optional
+clutter boxes on the floor) or an open façade (sky outside, the building's
+interior behind the glass). The glass itself is invisible to ``cast`` (and
+does not refract); ``glass_distance`` says where a ray crosses the pane so the
+scanner can make the occasional glass return.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -23,6 +27,10 @@ from wsr_gtsam.errors import ConfigError
 
 FloatArray = npt.NDArray[np.float64]
 SceneKind = Literal["lab", "facade"]
+TopEdge = Literal["square", "bevel", "round"]
+BeadKind = Literal["none", "sealant", "gasket"]
+AxisBox = tuple[tuple[float, float, float], tuple[float, float, float]]
+"""An axis-aligned box (lo, hi) in the window frame (m)."""
 
 _EPS = 1e-12
 
@@ -162,13 +170,121 @@ def _quad(a: FloatArray, b: FloatArray, c: FloatArray, d: FloatArray) -> list[Fl
     return [np.stack([a, b, c]), np.stack([a, c, d])]
 
 
+def _arc(
+    center: tuple[float, float], radius: float, a0: float, a1: float, n: int
+) -> list[tuple[float, float]]:
+    """Points of a circular arc from angle a0 to a1 (rad), both ends included."""
+    return [
+        (center[0] + radius * math.cos(a), center[1] + radius * math.sin(a))
+        for a in np.linspace(a0, a1, n + 1)
+    ]
+
+
+@dataclass(frozen=True)
+class FrameProfile:
+    """Cross-section of the window frame, swept along the inner outline (m).
+
+    Coordinates (u, z): u outward from the inner outline (the line where the
+    frame's inner face meets the glass plane), z above the glass surface. The
+    inner face rises from ``below_glass_m`` under the glass plane (the frame's
+    part under the pane's surface, seen through the glass) to
+    ``face_height_m``; its top edge is square, bevelled (a 45° chamfer of
+    ``top_edge_m``) or rounded (radius ``top_edge_m``); the top runs
+    ``top_width_m`` outward, then the outer face drops to the base. In the
+    glass corner an optional bead of leg ``bead_m``: ``sealant`` (a concave
+    tooled fillet) or ``gasket`` (a convex rubber lip).
+    """
+
+    face_height_m: float
+    top_width_m: float
+    top_edge: TopEdge = "square"
+    top_edge_m: float = 0.0
+    bead: BeadKind = "none"
+    bead_m: float = 0.0
+    below_glass_m: float = 0.0
+    arc_segments: int = 4
+
+    def __post_init__(self) -> None:
+        h, w = self.face_height_m, self.top_width_m
+        if not (h > 0 and w > 0):
+            raise ConfigError("frame profile: face height and top width must be positive")
+        if self.top_edge not in ("square", "bevel", "round"):
+            raise ConfigError(f"frame profile: unknown top edge {self.top_edge!r}")
+        if self.bead not in ("none", "sealant", "gasket"):
+            raise ConfigError(f"frame profile: unknown bead {self.bead!r}")
+        if self.top_edge != "square" and not 0 < self.top_edge_m < 0.5 * min(h, w):
+            raise ConfigError("frame profile: top edge size must be in (0, half the face)")
+        if self.bead != "none" and not 0 < self.bead_m < 0.5 * h:
+            raise ConfigError("frame profile: bead size must be in (0, half the face height)")
+        if self.below_glass_m < 0 or self.arc_segments < 1:
+            raise ConfigError("frame profile: below_glass_m ≥ 0 and arc_segments ≥ 1 required")
+
+    def polyline(self, base_z_m: float) -> FloatArray:
+        """The profile's vertices (K, 2) as (u, z), inner face first, outer face last.
+
+        ``base_z_m`` is where the outer face ends (the lab floor, or the
+        glass underside on a façade).
+        """
+        h, w, e, b, n = (
+            self.face_height_m,
+            self.top_width_m,
+            self.top_edge_m,
+            self.bead_m,
+            self.arc_segments,
+        )
+        below = -self.below_glass_m if self.below_glass_m > 0 else 0.0
+        pts: list[tuple[float, float]] = [(0.0, below)]
+        if self.bead == "none":
+            if self.below_glass_m > 0:
+                pts.append((0.0, 0.0))
+        else:
+            if self.below_glass_m > 0:
+                pts.append((0.0, 0.0))
+            pts.append((-b, 0.0))
+            if self.bead == "sealant":  # concave: centre off the face, over the glass
+                pts += _arc((-b, b), b, -0.5 * math.pi, 0.0, n)[1:]
+            else:  # gasket: convex lip about the glass corner
+                pts += _arc((0.0, 0.0), b, math.pi, 0.5 * math.pi, n)[1:]
+        if self.top_edge == "square":
+            pts.append((0.0, h))
+        elif self.top_edge == "bevel":
+            pts += [(0.0, h - e), (e, h)]
+        else:
+            pts += _arc((e, h - e), e, math.pi, 0.5 * math.pi, n)
+        pts += [(w, h), (w, base_z_m)]
+        return np.array(pts, dtype=float)
+
+    @property
+    def top_z_m(self) -> float:
+        """Highest point of the profile above the glass (m)."""
+        return self.face_height_m
+
+
+def ray_aabb(o: FloatArray, d: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
+    """Distance along each ray to the axis-aligned box [lo, hi] (slab test); inf if missed."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1 = (lo[None, :] - o) / d
+        t2 = (hi[None, :] - o) / d
+    parallel = np.abs(d) < _EPS
+    inside = (o >= lo) & (o <= hi)
+    # a ray parallel to a slab: unbounded inside it, never entering it outside
+    t1 = np.where(parallel, np.where(inside, -np.inf, np.inf), t1)
+    t2 = np.where(parallel, np.inf, t2)
+    tn = np.max(np.minimum(t1, t2), axis=1)
+    tf = np.min(np.maximum(t1, t2), axis=1)
+    hit = (tn <= tf) & (tf > 1e-9)
+    return np.where(hit, np.maximum(tn, 0.0), np.inf)
+
+
 @dataclass(frozen=True)
 class Scene:
     """Window, frame and surroundings; the window frame placed in odom by ``window_from_odom``.
 
     ``corners_window`` is the inner outline (CCW, window frame, m);
     ``window_from_odom`` = (x, y, θ) of the odom origin (the robot's first
-    pose) in the window frame.
+    pose) in the window frame. ``profile`` is the frame's cross-section (None:
+    the box of ``frame_height_m`` × ``frame_width_m``); ``clutter_boxes`` are
+    opaque boxes (window frame) outside the frame.
     """
 
     corners_window: FloatArray
@@ -180,35 +296,56 @@ class Scene:
     ceiling_z_m: float = 2.6
     room_margin_m: tuple[float, float, float, float] = (1.5, 2.0, 1.2, 1.8)  # -x, +x, -y, +y
     facade_depth_m: float = 4.5  # facade: interior back wall behind the glass
+    profile: FrameProfile | None = None
+    clutter_boxes: tuple[AxisBox, ...] = ()
 
     def __post_init__(self) -> None:
         poly = validate_polygon(self.corners_window)
         object.__setattr__(self, "corners_window", poly)
         if self.kind not in ("lab", "facade"):
             raise ConfigError(f"scene: expected 'lab' or 'facade', got {self.kind!r}")
-        if not (self.frame_height_m > 0 and self.frame_width_m > 0):
-            raise ConfigError("scene: frame height and width must be positive")
-        outer = offset_polygon(poly, self.frame_width_m, "window frame")
+        if self.profile is None:
+            if not (self.frame_height_m > 0 and self.frame_width_m > 0):
+                raise ConfigError("scene: frame height and width must be positive")
+            profile = FrameProfile(self.frame_height_m, self.frame_width_m)
+            object.__setattr__(self, "profile", profile)
+        else:
+            profile = self.profile
+            object.__setattr__(self, "frame_height_m", profile.face_height_m)
+            object.__setattr__(self, "frame_width_m", profile.top_width_m)
+        base = self.floor_z_m if self.kind == "lab" else min(0.0, -profile.below_glass_m)
+        section = profile.polyline(base)
+        outer = offset_polygon(poly, profile.top_width_m, "window frame")
         object.__setattr__(self, "_outer", outer)
-        object.__setattr__(self, "_tris", self._frame_triangles(poly, outer))
+        object.__setattr__(self, "_section", section)
+        object.__setattr__(self, "_tris", self._frame_triangles(poly, section))
+        object.__setattr__(self, "_z_range", (float(section[:, 1].min()), profile.top_z_m))
 
     # ------------------------------------------------------------------ geometry
 
-    def _frame_triangles(self, inner: FloatArray, outer: FloatArray) -> FloatArray:
-        h = self.frame_height_m
-        base = self.floor_z_m if self.kind == "lab" else 0.0
+    def _frame_triangles(self, inner: FloatArray, section: FloatArray) -> FloatArray:
+        """Triangles of the profile ``section`` (K, 2) swept along ``inner``, edge by edge."""
+        rings: list[FloatArray] = []
+        offsets: dict[float, FloatArray] = {0.0: inner}
+        for u, z in section:
+            u = float(u)
+            if u not in offsets:
+                offsets[u] = offset_polygon(inner, u, "window frame")
+            ring = offsets[u]
+            rings.append(np.column_stack([ring, np.full(len(ring), float(z))]))
         tris: list[FloatArray] = []
         m = len(inner)
         for i in range(m):
             j = (i + 1) % m
-            pi0, pi1 = np.r_[inner[i], 0.0], np.r_[inner[j], 0.0]
-            ti0, ti1 = np.r_[inner[i], h], np.r_[inner[j], h]
-            to0, to1 = np.r_[outer[i], h], np.r_[outer[j], h]
-            po0, po1 = np.r_[outer[i], base], np.r_[outer[j], base]
-            tris += _quad(pi0, pi1, ti1, ti0)  # inner face (what the laser sees)
-            tris += _quad(ti0, ti1, to1, to0)  # top
-            tris += _quad(to0, to1, po1, po0)  # outer face
+            for k in range(len(rings) - 1):
+                a, b = rings[k], rings[k + 1]
+                tris += _quad(a[i], a[j], b[j], b[i])
         return np.array(tris)
+
+    @property
+    def section(self) -> FloatArray:
+        """The frame's cross-section (K, 2) as swept: (u outward, z up), m."""
+        return np.asarray(self._section)  # type: ignore[attr-defined]
 
     @property
     def corners_odom(self) -> FloatArray:
@@ -256,17 +393,36 @@ class Scene:
 
         Rays in odom 3D, (N, 3) each. The glass is transparent here.
         """
+        return self.cast_with_source(origins, directions)[0]
+
+    def cast_with_source(
+        self, origins: FloatArray, directions: FloatArray
+    ) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
+        """``cast``'s ranges and, per ray, whether the first surface hit is the frame."""
         o, d = self._to_window(origins, directions)
         t = np.full(len(o), np.inf)
         # only rays that can reach the frame's height band are tested against it
         zlo = self.floor_z_m if self.kind == "lab" else 0.0
+        zlo = min(zlo, self._z_range[0])  # type: ignore[attr-defined]
         h = self.frame_height_m
         may = ~(((o[:, 2] > h) & (d[:, 2] >= 0)) | ((o[:, 2] < zlo) & (d[:, 2] <= 0)))
         if np.any(may):
             t[may] = ray_triangles(o[may], d[may], np.asarray(self._tris))  # type: ignore[attr-defined]
-        return np.minimum(t, self._surroundings(o, d))
+        rest = self._surroundings(o, d)
+        return np.minimum(t, rest), t <= rest
+
+    def _clutter(self, o: FloatArray, d: FloatArray) -> FloatArray:
+        t = np.full(len(o), np.inf)
+        for lo, hi in self.clutter_boxes:
+            t = np.minimum(t, ray_aabb(o, d, np.array(lo, dtype=float), np.array(hi, dtype=float)))
+        return t
 
     def _surroundings(self, o: FloatArray, d: FloatArray) -> FloatArray:
+        if self.clutter_boxes:
+            return np.minimum(self._room(o, d), self._clutter(o, d))
+        return self._room(o, d)
+
+    def _room(self, o: FloatArray, d: FloatArray) -> FloatArray:
         xmin, ymin = self.corners_window.min(axis=0)
         xmax, ymax = self.corners_window.max(axis=0)
         mx0, mx1, my0, my1 = self.room_margin_m

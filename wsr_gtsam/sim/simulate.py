@@ -21,7 +21,7 @@ from wsr_gtsam.sim.motion import Direction, DriverParams, TeleopDriver, lap_path
 from wsr_gtsam.sim.presets import NOISE_PRESETS, NoiseParams, noise_preset
 from wsr_gtsam.sim.robot import GRAVITY, RobotGeometry, drive, imu_samples, wheel_odometry
 from wsr_gtsam.sim.scanner import ScannerParams, simulate_scans
-from wsr_gtsam.sim.scene import Scene, SceneKind, validate_polygon
+from wsr_gtsam.sim.scene import AxisBox, FrameProfile, Scene, SceneKind, validate_polygon
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -36,7 +36,11 @@ class SimConfig:
     ``corners`` is the frame's inner outline in the window frame (any simple
     polygon; made counter-clockwise). ``start`` is (x, y, θ) in the window
     frame, None to start on the path. ``noise`` names a preset;
-    ``noise_params`` overrides it when given.
+    ``noise_params`` overrides it when given. ``profile`` is the frame's
+    cross-section (None: the box of ``frame_height_m`` × ``frame_width_m``);
+    ``clutter_boxes`` are opaque boxes outside the frame (window frame);
+    ``truth_extra`` adds entries to the log's ground-truth notes (a world's
+    parameters, see ``wsr_gtsam.sim.worlds``).
     """
 
     corners: tuple[tuple[float, float], ...] = PAPER_WINDOW
@@ -64,6 +68,9 @@ class SimConfig:
     robot: RobotGeometry = field(default_factory=RobotGeometry)
     driver: DriverParams = field(default_factory=DriverParams)
     start_ns: int = 1_700_000_000 * 10**9
+    profile: FrameProfile | None = None
+    clutter_boxes: tuple[AxisBox, ...] = ()
+    truth_extra: tuple[tuple[str, str], ...] = ()
 
     def __post_init__(self) -> None:
         validate_polygon(np.array(self.corners, dtype=float))
@@ -139,6 +146,8 @@ def simulate(config: SimConfig, seed: int = 0) -> Simulation:
         kind=config.scene,
         frame_height_m=config.frame_height_m,
         frame_width_m=config.frame_width_m,
+        profile=config.profile,
+        clutter_boxes=config.clutter_boxes,
     )
     driver = TeleopDriver(
         path,
@@ -214,7 +223,7 @@ def simulate(config: SimConfig, seed: int = 0) -> Simulation:
     records.sort(key=lambda r: (r.stamp_ns, _ORDER[type(r).__name__]))
     truth = WindowTruth(
         corners=tuple((float(x), float(y)) for x, y in scene.corners_odom),
-        frame_height_m=config.frame_height_m,
+        frame_height_m=scene.frame_height_m,
         extra={
             "source": "wsr_gtsam.sim",
             "seed": str(seed),
@@ -223,11 +232,12 @@ def simulate(config: SimConfig, seed: int = 0) -> Simulation:
             "laps": str(config.laps),
             "direction": config.direction,
             "follow_distance_m": f"{config.follow_distance_m:g}",
-            "frame_width_m": f"{config.frame_width_m:g}",
+            "frame_width_m": f"{scene.frame_width_m:g}",
             "start_in_window": ",".join(f"{v:.6f}" for v in path.start),
             "corners_window": ";".join(f"{x:g},{y:g}" for x, y in scene.corners_window),
             "wheel_radius_error": ",".join(f"{v:g}" for v in noise.wheel_radius_error),
             "wheel_separation_error": f"{noise.wheel_separation_error:g}",
+            **dict(config.truth_extra),
         },
     )
     return Simulation(records, config.mount, truth, config, seed)
