@@ -320,6 +320,7 @@ class Scene:
         object.__setattr__(self, "_section", section)
         object.__setattr__(self, "_tris", self._frame_triangles(poly, section))
         object.__setattr__(self, "_z_range", (float(section[:, 1].min()), profile.top_z_m))
+        object.__setattr__(self, "_clear", self._clear_region(poly, section))
 
     # ------------------------------------------------------------------ geometry
 
@@ -341,6 +342,22 @@ class Scene:
                 a, b = rings[k], rings[k + 1]
                 tris += _quad(a[i], a[j], b[j], b[i])
         return np.array(tris)
+
+    @staticmethod
+    def _clear_region(inner: FloatArray, section: FloatArray) -> FloatArray | None:
+        """A convex polygon inside which no frame surface lies (None if the outline is not convex).
+
+        A ray whose stretch between the frame's top and bottom heights starts and
+        ends inside it cannot meet the frame: the ray caster skips it.
+        """
+        edges = np.roll(inner, -1, axis=0) - inner
+        turns = edges[:, 0] * np.roll(edges[:, 1], -1) - edges[:, 1] * np.roll(edges[:, 0], -1)
+        if np.any(turns <= 0):
+            return None
+        try:
+            return offset_polygon(inner, float(section[:, 0].min()) - 1e-3)
+        except ConfigError:
+            return None
 
     @property
     def section(self) -> FloatArray:
@@ -406,6 +423,19 @@ class Scene:
         zlo = min(zlo, self._z_range[0])  # type: ignore[attr-defined]
         h = self.frame_height_m
         may = ~(((o[:, 2] > h) & (d[:, 2] >= 0)) | ((o[:, 2] < zlo) & (d[:, 2] <= 0)))
+        clear = self._clear  # type: ignore[attr-defined]
+        if clear is not None:
+            # rays coming down from above the frame: skip those that cross the frame's
+            # heights well inside the outline (most of a scan's downward rays)
+            down = np.flatnonzero(may & (o[:, 2] > h) & (d[:, 2] < 0))
+            if len(down):
+                od, dd = o[down], d[down]
+                t_top = (h - od[:, 2]) / dd[:, 2]
+                t_bot = (zlo - od[:, 2]) / dd[:, 2]
+                p_top = od[:, :2] + t_top[:, None] * dd[:, :2]
+                p_bot = od[:, :2] + t_bot[:, None] * dd[:, :2]
+                inside = points_in_polygon(p_top, clear) & points_in_polygon(p_bot, clear)
+                may[down[inside]] = False
         if np.any(may):
             t[may] = ray_triangles(o[may], d[may], np.asarray(self._tris))  # type: ignore[attr-defined]
         rest = self._surroundings(o, d)

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from wsr_gtsam.errors import ConfigError
 from wsr_gtsam.records import Mount
@@ -28,6 +29,7 @@ from wsr_gtsam.sim.scene import AxisBox, FrameProfile
 from wsr_gtsam.sim.simulate import SimConfig
 
 WORLD_FORMAT = "wsr.world/1"
+FloatArray = npt.NDArray[np.float64]
 _WORLD_STREAM = 0x574F524C  # a fixed tag so the world draw is independent of the noise streams
 
 
@@ -277,3 +279,33 @@ def world_params_of(extra: dict[str, str]) -> dict[str, Any] | None:
     if not isinstance(params, dict):
         raise ConfigError("world_params: expected a JSON object")
     return params
+
+
+def far_face_hits(
+    profile: FrameProfile,
+    laser_height_m: float,
+    n_rays: int,
+    standoff_m: float,
+    band_m: tuple[float, float] = (0.003, 0.06),
+) -> dict[int, FloatArray]:
+    """Heights (m) where the scan's rays meet the in-band part of a face ``standoff_m`` away.
+
+    The laser (vertical mount, no bracket error or jitter) sits ``laser_height_m``
+    above the glass; its rays leave at the fixed angles −π + i·2π/n of the scan.
+    The in-band part of the inner face runs from the band floor (or the bead's
+    top) to the start of the top edge's bevel or rounding. Keyed by side (+1
+    left, −1 right); an empty array is a blind standoff on that side: no ray
+    lands on the in-band face, one ray clears the top and the next falls below
+    the band.
+    """
+    lo = max(band_m[0], profile.bead_m)
+    hi = min(profile.face_height_m - profile.top_edge_m, band_m[1])
+    a = -math.pi + 2.0 * math.pi * np.arange(n_rays) / n_rays
+    out: dict[int, FloatArray] = {}
+    for side in (1, -1):
+        # base_link direction (0, cos a, sin a): left for cos a > 0, right for cos a < 0
+        dy, dz = np.cos(a), np.sin(a)
+        use = (side * dy > 1e-12) & (dz < 0)
+        z = laser_height_m + standoff_m * dz[use] / np.abs(dy[use])
+        out[side] = np.sort(z[(z >= lo) & (z <= hi)])
+    return out
