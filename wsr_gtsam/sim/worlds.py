@@ -55,7 +55,9 @@ RANGES: dict[str, Range] = {
     "scan_step_deg": Range(0.3, 1.0, "A2M8: step = 360°·scan rate / sample rate, 0.3–1.0° kept"),
     "angle_jitter_deg": Range(0.02, 0.2, "assumed: motor ripple; paper preset 0.05°, harsh 0.2°"),
     "laser_height_m": Range(0.10, 0.25, "assumed: scanner on top of a 0.1–0.25 m tall robot"),
-    "bracket_error_rad": Range(-0.0105, 0.0105, "assumed: hand-made bracket, ±0.6° per axis"),
+    "bracket_error_rad": Range(
+        -0.0105, 0.0105, "assumed: hand-made bracket, σ 0.2° per axis, bent ≤ 0.6° (clipped)"
+    ),
     # --- frame profile
     "face_height_m": Range(
         0.010, 0.040, "assumed: glazing beads / pressure caps of aluminium profiles"
@@ -72,6 +74,9 @@ RANGES: dict[str, Range] = {
     "spurious_return_prob": Range(0.0, 0.003, "assumed: dust, spray or a cable in front"),
     "clutter_boxes": Range(0, 3, "assumed: buckets, tool cases on the lab floor"),
 }
+
+BRACKET_STD_RAD = math.radians(0.2)
+"""σ of the bracket's error per axis (assumed: as the ``paper`` preset's hand-made bracket)."""
 
 GLASS_THICKNESSES_M: tuple[float, ...] = (0.004, 0.005, 0.006, 0.008, 0.010)
 """EN 572-2 nominal float-glass thicknesses within the drawn span (m)."""
@@ -189,7 +194,10 @@ def draw_world(seed: int) -> WorldParams:
     step = 360.0 / n_rays
     jitter = math.radians(_u(rng, "angle_jitter_deg")) if rng.random() < 0.5 else 0.0
     laser_h = _u(rng, "laser_height_m")
-    bracket = tuple(_u(rng, "bracket_error_rad") for _ in range(3))
+    br = RANGES["bracket_error_rad"]
+    bracket = tuple(
+        float(np.clip(rng.normal(0.0, BRACKET_STD_RAD), br.lo, br.hi)) for _ in range(3)
+    )
     # frame profile
     face_h, top_w = _u(rng, "face_height_m"), _u(rng, "top_width_m")
     edge = ("square", "bevel", "round")[int(rng.integers(3))]
