@@ -36,11 +36,14 @@ import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from benchmarks.provenance import code_version
+
+if TYPE_CHECKING:
+    from wsr_gtsam.sim.worlds import WorldParams
 
 SIDE_BOUND_M = 0.003
 CORNER_BOUND_M = 0.005
@@ -48,16 +51,25 @@ CHI2_2_3SIGMA = 11.829  # χ²₂ quantile at 0.9973 = −2 ln(1 − 0.9973)
 
 
 def run_world(seed: int) -> dict[str, Any]:
-    """One world through the ``default`` estimator: errors, σ and z of sides, corners, heading."""
+    """World ``seed`` of the family through the ``default`` estimator (``evaluate_world``)."""
+    from wsr_gtsam.sim.worlds import draw_world
+
+    return evaluate_world(draw_world(seed))
+
+
+def evaluate_world(world: WorldParams) -> dict[str, Any]:
+    """One world through the ``default`` estimator: errors, σ and z of sides, corners, heading.
+
+    The simulation's seed is the world's own.
+    """
     from wsr_gtsam.config import default_config
     from wsr_gtsam.core.metrics import corner_errors, match_corners, signed_area
     from wsr_gtsam.core.window_graph import solve_for_estimator
     from wsr_gtsam.errors import WsrError
     from wsr_gtsam.pipeline import run_records
     from wsr_gtsam.sim.simulate import simulate
-    from wsr_gtsam.sim.worlds import draw_world
 
-    world = draw_world(seed)
+    seed = world.seed
     out: dict[str, Any] = {"seed": seed, "params": world.as_dict(), "error": ""}
     t0 = time.perf_counter()
     sim = simulate(world.sim_config(), seed=seed)
@@ -100,7 +112,8 @@ def run_world(seed: int) -> dict[str, Any]:
     return out
 
 
-def _passes(r: dict[str, Any]) -> bool:
+def passes(r: dict[str, Any]) -> bool:
+    """The world's bound: sides ≤ 3 mm and corners ≤ 5 mm RMS (no window: fails)."""
     if r["error"]:
         return False
     return max(abs(v) for v in r["side_err"]) <= SIDE_BOUND_M and r["corner_rms"] <= CORNER_BOUND_M
@@ -160,7 +173,7 @@ def _breakdown(rows: Sequence[dict[str, Any]]) -> list[str]:
     def rate(sel: list[dict[str, Any]]) -> str:
         if not sel:
             return "—"
-        return f"{sum(_passes(r) for r in sel)}/{len(sel)}"
+        return f"{sum(passes(r) for r in sel)}/{len(sel)}"
 
     groups: list[tuple[str, list[tuple[str, Callable[[dict[str, Any]], bool]]]]] = [
         (
@@ -229,7 +242,7 @@ def _breakdown(rows: Sequence[dict[str, Any]]) -> list[str]:
 def report(rows: Sequence[dict[str, Any]], seeds: Sequence[int], elapsed_s: float) -> str:
     """The markdown of a run: distributions, z statistics, breakdown, failures."""
     ok = [r for r in rows if not r["error"]]
-    n_pass = sum(_passes(r) for r in rows)
+    n_pass = sum(passes(r) for r in rows)
     side_abs = [abs(v) for r in ok for v in r["side_err"]]
     side_worst = [max(abs(v) for v in r["side_err"]) for r in ok]
     corner = [r["corner_rms"] for r in ok]
@@ -276,7 +289,7 @@ def report(rows: Sequence[dict[str, Any]], seeds: Sequence[int], elapsed_s: floa
         f"{np.median([r['duration_s'] for r in rows]):.0f} s median. The drives are "
         "the family's own (no scan rate or duration is cut for the benchmark).",
     ]
-    fails = [r for r in rows if not _passes(r)]
+    fails = [r for r in rows if not passes(r)]
     if fails:
         lines += ["", "## Failing worlds", ""]
         for r in fails:

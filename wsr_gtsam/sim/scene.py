@@ -318,7 +318,16 @@ class Scene:
         outer = offset_polygon(poly, profile.top_width_m, "window frame")
         object.__setattr__(self, "_outer", outer)
         object.__setattr__(self, "_section", section)
-        object.__setattr__(self, "_tris", self._frame_triangles(poly, section))
+        tris = self._frame_triangles(poly, section)
+        object.__setattr__(self, "_tris", tris)
+        # the triangles of each outline edge (a run of the array) and their bounding box
+        per_edge = len(tris) // len(poly)
+        groups = []
+        for i in range(len(poly)):
+            g = tris[i * per_edge : (i + 1) * per_edge]
+            pts = g.reshape(-1, 3)
+            groups.append((g, pts.min(axis=0) - 1e-6, pts.max(axis=0) + 1e-6))
+        object.__setattr__(self, "_edge_groups", groups)
         object.__setattr__(self, "_z_range", (float(section[:, 1].min()), profile.top_z_m))
         object.__setattr__(self, "_clear", self._clear_region(poly, section))
 
@@ -437,9 +446,18 @@ class Scene:
                 inside = points_in_polygon(p_top, clear) & points_in_polygon(p_bot, clear)
                 may[down[inside]] = False
         if np.any(may):
-            t[may] = ray_triangles(o[may], d[may], np.asarray(self._tris))  # type: ignore[attr-defined]
+            t[may] = self._frame_hits(o[may], d[may])
         rest = self._surroundings(o, d)
         return np.minimum(t, rest), t <= rest
+
+    def _frame_hits(self, o: FloatArray, d: FloatArray) -> FloatArray:
+        """Nearest frame hit per ray (an edge's triangles tested only if its box is met)."""
+        t = np.full(len(o), np.inf)
+        for tris, lo, hi in self._edge_groups:  # type: ignore[attr-defined]
+            near = np.flatnonzero(np.isfinite(ray_aabb(o, d, lo, hi)))
+            if len(near):
+                t[near] = np.minimum(t[near], ray_triangles(o[near], d[near], tris))
+        return t
 
     def _clutter(self, o: FloatArray, d: FloatArray) -> FloatArray:
         t = np.full(len(o), np.inf)

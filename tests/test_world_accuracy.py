@@ -1,0 +1,122 @@
+"""Three fixed worlds of the simulator's family held to the accuracy bounds and the 3σ rule.
+
+Each is a draw of ``wsr_gtsam.sim.worlds.draw_world`` made small (one lap of a
+window ≤ 1.5 m) so the suite stays quick: its frame profile, scanner, returns
+and start are the draw's own. The third sits at a blind standoff: across the
+window, no ray of its scan lands on the in-band part of the far inner face
+(computed from the geometry below), so the far side's only frame returns are
+the top's or the bead's.
+
+The bounds: sides within 3 mm, corners within 5 mm RMS, and no side's error
+beyond 3 times the σ the window reports.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+import pytest
+
+from benchmarks.robustness import CORNER_BOUND_M, SIDE_BOUND_M, evaluate_world
+from wsr_gtsam.config import default_config
+from wsr_gtsam.sim.worlds import RANGES, WorldParams, draw_world, far_face_hits
+
+
+def _small(
+    seed: int,
+    width_m: float,
+    height_m: float,
+    *,
+    follow_m: float | None = None,
+    exact_angles: bool = False,
+) -> WorldParams:
+    """World ``seed`` on a smaller window, one lap; its start mapped into the new window.
+
+    ``exact_angles`` removes the angle jitter and the bracket error, so the
+    rays leave at the scan's nominal angles (what the blind-standoff geometry
+    assumes).
+    """
+    w = draw_world(seed)
+    m = RANGES["start_margin_m"].lo
+    sx = m + (w.start[0] - m) * (width_m - 2 * m) / (w.width_m - 2 * m)
+    sy = m + (w.start[1] - m) * (height_m - 2 * m) / (w.height_m - 2 * m)
+    changes: dict[str, Any] = {
+        "width_m": width_m,
+        "height_m": height_m,
+        "laps": 1,
+        "start": (sx, sy, w.start[2]),
+    }
+    if follow_m is not None:
+        changes["follow_distance_m"] = follow_m
+    if exact_angles:
+        changes.update(angle_jitter_rad=0.0, bracket_error_rpy_rad=(0.0, 0.0, 0.0))
+    return dataclasses.replace(w, **changes)
+
+
+# A bevelled 26 mm face, 0.41° step with jitter, mixed pixels, bright frame, lab.
+PLAIN = _small(114, 1.0, 1.4)
+# A dark frame (half its returns lost), mixed pixels on most beams, an 8 mm gasket, façade.
+DARK_GASKET = _small(123, 1.0, 1.4)
+# 0.95° step, laser 0.22 m, a 21 mm rounded face with a 7.4 mm gasket: both far faces blind.
+BLIND = _small(120, 1.38, 1.51, follow_m=0.2, exact_angles=True)
+
+
+def _far_standoffs(w: WorldParams) -> list[float]:
+    """Lateral distance from the laser to the far face while driving along each side (m)."""
+    return [w.width_m - w.follow_distance_m, w.height_m - w.follow_distance_m]
+
+
+def test_blind_world_is_blind_at_its_standoffs() -> None:
+    """No ray lands on the in-band far face at either standoff, over ±20 mm of drift."""
+    n_rays = round(360.0 / BLIND.scan_step_deg)
+    band = default_config().scan.frame_band_m
+    for d in _far_standoffs(BLIND):
+        for dd in np.linspace(-0.02, 0.02, 21):
+            hits = far_face_hits(BLIND.profile, BLIND.laser_height_m, n_rays, d + dd, band)
+            assert all(len(z) == 0 for z in hits.values()), (d + dd, hits)
+    # the other two are not blind: some ray lands on each far face's in-band part
+    for w in (PLAIN, DARK_GASKET):
+        n = round(360.0 / w.scan_step_deg)
+        for d in _far_standoffs(w):
+            hits = far_face_hits(w.profile, w.laser_height_m, n, d, band)
+            assert all(len(z) > 0 for z in hits.values()), (w.seed, d, hits)
+
+
+def _check(world: WorldParams) -> None:
+    r = evaluate_world(world)
+    assert not r["error"], r["error"]
+    sides = np.asarray(r["side_err"])
+    sigma = np.asarray(r["side_std"])
+    msg = (
+        f"sides {np.round(1e3 * sides, 2)} mm (σ {np.round(1e3 * sigma, 2)}), "
+        f"corners {1e3 * r['corner_rms']:.2f} mm RMS"
+    )
+    assert np.all(np.abs(sides) <= SIDE_BOUND_M), msg
+    assert r["corner_rms"] <= CORNER_BOUND_M, msg
+    assert np.all(np.abs(sides) <= 3.0 * sigma), msg
+
+
+@pytest.mark.slow
+def test_plain_world_within_bounds() -> None:
+    _check(PLAIN)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(
+    strict=True,
+    reason="returns from the gasket lip are taken as the inner face: sides come out short",
+)
+def test_dark_gasket_world_within_bounds() -> None:
+    _check(DARK_GASKET)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(
+    strict=True,
+    reason="blind standoff: returns from the frame's top are taken as the far face, "
+    "biased outward, with a σ that does not cover it",
+)
+def test_blind_standoff_world_within_bounds() -> None:
+    _check(BLIND)
