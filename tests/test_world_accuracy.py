@@ -5,7 +5,7 @@ window ≤ 1.5 m) so the suite stays quick: its frame profile, scanner, returns
 and start are the draw's own. The third sits at a blind standoff: across the
 window, no ray of its scan lands on the in-band part of the far inner face
 (computed from the geometry below), so the far side's only frame returns are
-the top's or the bead's.
+those of the frame's top.
 
 The bounds: sides within 3 mm, corners within 5 mm RMS, and no side's error
 beyond 3 times the σ the window reports.
@@ -59,8 +59,8 @@ def _small(
 PLAIN = _small(114, 1.0, 1.4)
 # A dark frame (half its returns lost), mixed pixels on most beams, an 8 mm gasket, façade.
 DARK_GASKET = _small(123, 1.0, 1.4)
-# 0.95° step, laser 0.22 m, a 21 mm rounded face with a 7.4 mm gasket: both far faces blind.
-BLIND = _small(120, 1.38, 1.51, follow_m=0.2, exact_angles=True)
+# 0.60° step, laser 0.19 m, an 11 mm bevelled face, no bead, façade: both far faces blind.
+BLIND = _small(177, 1.423, 1.516, follow_m=0.2, exact_angles=True)
 
 
 def _far_standoffs(w: WorldParams) -> list[float]:
@@ -104,10 +104,6 @@ def test_plain_world_within_bounds() -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="returns from the gasket lip are taken as the inner face: sides come out short",
-)
 def test_dark_gasket_world_within_bounds() -> None:
     _check(DARK_GASKET)
 
