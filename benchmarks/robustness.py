@@ -208,6 +208,14 @@ def _breakdown(rows: Sequence[dict[str, Any]]) -> list[str]:
                 ("≥ 3 m", lambda p: max(p["width_m"], p["height_m"]) >= 3.0),
             ],
         ),
+        (
+            "laser height",
+            [
+                ("< 0.15 m", lambda p: p["laser_height_m"] < 0.15),
+                ("0.15–0.20 m", lambda p: 0.15 <= p["laser_height_m"] < 0.2),
+                ("≥ 0.20 m", lambda p: p["laser_height_m"] >= 0.2),
+            ],
+        ),
         ("laps", [(str(n), lambda p, n=n: p["laps"] == n) for n in (1, 2, 3)]),
         ("frame", [("dark", lambda p: p["dark_frame"]), ("bright", lambda p: not p["dark_frame"])]),
         (
@@ -236,10 +244,45 @@ def _breakdown(rows: Sequence[dict[str, Any]]) -> list[str]:
             f"{label}: {rate([r for r in rows if f(r['params'])])}" for label, f in cells
         )
         lines.append(f"| {name} | {text} |")
+    # which way the worst side errs, by the bead in the glass corner
+    lines += [
+        "",
+        "Sign of the worst side's error in worlds over the bound (+: outward, too long), "
+        "and worlds without a window by scene:",
+        "",
+        "| bead | over the bound: + / − | within: + / − |",
+        "| --- | --- | --- |",
+    ]
+    for bead in ("none", "sealant", "gasket"):
+        counts = {(f, sgn): 0 for f in (True, False) for sgn in ("+", "-")}
+        for r in rows:
+            if r["error"] or r["params"]["profile_bead"] != bead:
+                continue
+            e = max(r["side_err"], key=abs)
+            counts[(not passes(r), "+" if e > 0 else "-")] += 1
+        lines.append(
+            f"| {bead} | {counts[(True, '+')]} / {counts[(True, '-')]} | "
+            f"{counts[(False, '+')]} / {counts[(False, '-')]} |"
+        )
+    none = [r for r in rows if r["error"]]
+    if none:
+        by_scene = {k: sum(r["params"]["scene"] == k for r in none) for k in ("lab", "facade")}
+        heights = sorted(1e3 * r["params"]["laser_height_m"] for r in none)
+        lines += [
+            "",
+            f"No window: {by_scene['lab']} lab, {by_scene['facade']} façade; laser heights "
+            f"{heights[0]:.0f}–{heights[-1]:.0f} mm (all worlds: median "
+            f"{1e3 * np.median([r['params']['laser_height_m'] for r in rows]):.0f} mm).",
+        ]
     return lines
 
 
-def report(rows: Sequence[dict[str, Any]], seeds: Sequence[int], elapsed_s: float) -> str:
+def report(
+    rows: Sequence[dict[str, Any]],
+    seeds: Sequence[int],
+    elapsed_s: float,
+    code: str | None = None,
+) -> str:
     """The markdown of a run: distributions, z statistics, breakdown, failures."""
     ok = [r for r in rows if not r["error"]]
     n_pass = sum(passes(r) for r in rows)
@@ -311,8 +354,22 @@ def report(rows: Sequence[dict[str, Any]], seeds: Sequence[int], elapsed_s: floa
                 f"- world {r['seed']} — {what}. World: {_describe(r['params'])}. "
                 f"Rebuild: `wsr simulate w{r['seed']}.mcap --world random --seed {r['seed']}`."
             )
-    lines += ["", f"Generated in {elapsed_s:.0f} s from code {code_version()}."]
+    lines += ["", f"Generated in {elapsed_s:.0f} s from code {code or code_version()}."]
     return "\n".join(lines) + "\n"
+
+
+def _rerender(source: Path, out: Path, title: str) -> int:
+    """The markdown of a finished run from its JSON (same tables; no new measurement)."""
+    try:
+        data = json.loads(source.read_text(encoding="utf-8"))
+        rows, seeds = data["rows"], data["seeds"]
+    except (OSError, ValueError, KeyError) as exc:
+        print(f"{source}: not a robustness run ({exc})", file=sys.stderr)
+        return 1
+    text = report(rows, seeds, float(data.get("elapsed_s", float("nan"))), data.get("code"))
+    out.write_text(f"# {title}\n\n" + text, encoding="utf-8")
+    print(text)
+    return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -322,9 +379,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/robustness.md"))
     ap.add_argument("--title", type=str, default="Robustness over random worlds")
+    ap.add_argument(
+        "--from-json", type=Path, default=None, help="re-render the markdown of a run's JSON"
+    )
     a = ap.parse_args(argv)
     if a.worlds < 1 or a.jobs < 1 or a.first_seed < 0:
         ap.error("--worlds and --jobs must be ≥ 1, --first-seed ≥ 0")
+    if a.from_json is not None:
+        return _rerender(a.from_json, a.out, a.title)
     seeds = list(range(a.first_seed, a.first_seed + a.worlds))
     t0 = time.perf_counter()
     rows: list[dict[str, Any]] = []
@@ -354,7 +416,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(f"# {a.title}\n\n" + text, encoding="utf-8")
     a.out.with_suffix(".json").write_text(
-        json.dumps({"code": code_version(), "seeds": seeds, "rows": rows}, indent=1) + "\n",
+        json.dumps(
+            {"code": code_version(), "elapsed_s": elapsed, "seeds": seeds, "rows": rows},
+            indent=1,
+        )
+        + "\n",
         encoding="utf-8",
     )
     return 0
