@@ -9,7 +9,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from typer.testing import CliRunner
 
+from wsr_gtsam.cli import app
 from wsr_gtsam.errors import ConfigError
 from wsr_gtsam.io.log import LogReader
 from wsr_gtsam.records import Mount, Scan
@@ -17,7 +19,7 @@ from wsr_gtsam.sim.presets import IDEAL
 from wsr_gtsam.sim.robot import RobotGeometry
 from wsr_gtsam.sim.scanner import ScannerParams, simulate_scans
 from wsr_gtsam.sim.scene import FrameProfile, Scene
-from wsr_gtsam.sim.simulate import simulate, write_simulation
+from wsr_gtsam.sim.simulate import SimConfig
 from wsr_gtsam.sim.worlds import (
     GLASS_THICKNESSES_M,
     RANGES,
@@ -90,14 +92,23 @@ def test_every_range_says_where_it_comes_from() -> None:
         assert r.source.strip(), name
 
 
-def test_world_parameters_are_recorded_in_the_log(tmp_path: Path) -> None:
+def test_world_parameters_are_recorded_in_the_log(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``wsr simulate --world random`` writes the world's parameters into the log's notes."""
     w = draw_world(11)
-    cfg = dataclasses.replace(
-        w.sim_config(), corners=((0.0, 0.0), (0.6, 0.0), (0.6, 0.8), (0.0, 0.8)), start=None
-    )
-    cfg = dataclasses.replace(cfg, laps=1, follow_distance_m=0.2)
-    sim = simulate(cfg, seed=11)
-    path = write_simulation(sim, tmp_path / "w.mcap")
+
+    def small(seed: int) -> SimConfig:  # world 11 on a small window, to keep the test quick
+        assert seed == 11
+        cfg = dataclasses.replace(
+            w.sim_config(), corners=((0.0, 0.0), (0.6, 0.0), (0.6, 0.8), (0.0, 0.8))
+        )
+        return dataclasses.replace(cfg, laps=1, follow_distance_m=0.2, start=None)
+
+    monkeypatch.setattr("wsr_gtsam.sim.cli.world_config", small)
+    path = tmp_path / "w.mcap"
+    res = CliRunner().invoke(app, ["simulate", str(path), "--world", "random", "--seed", "11"])
+    assert res.exit_code == 0, res.output
     with LogReader(path) as r:
         truth = r.window_truth
     assert truth is not None
@@ -109,6 +120,15 @@ def test_world_parameters_are_recorded_in_the_log(tmp_path: Path) -> None:
     assert world_params_of({}) is None
     with pytest.raises(ConfigError, match="JSON"):
         world_params_of({"world_params": "{"})
+
+
+def test_random_world_refuses_shape_options(tmp_path: Path) -> None:
+    out = tmp_path / "x.mcap"
+    res = CliRunner().invoke(app, ["simulate", str(out), "--world", "random", "--window", "1x1"])
+    assert res.exit_code == 1 and "--world random" in res.output
+    res = CliRunner().invoke(app, ["simulate", str(out), "--world", "bogus"])
+    assert res.exit_code == 1 and "expected default or random" in res.output
+    assert not out.exists()
 
 
 # --------------------------------------------------------------------------- profile geometry
