@@ -167,6 +167,11 @@ def _describe(p: dict[str, Any]) -> str:
     )
 
 
+def _is(key: str, value: object) -> Callable[[dict[str, Any]], bool]:
+    """A world-parameter test: ``params[key] == value``."""
+    return lambda p: bool(p[key] == value)
+
+
 def _breakdown(rows: Sequence[dict[str, Any]]) -> list[str]:
     """Pass rate by a few world parameters (where failures concentrate)."""
 
@@ -216,7 +221,7 @@ def _breakdown(rows: Sequence[dict[str, Any]]) -> list[str]:
                 ("≥ 0.20 m", lambda p: p["laser_height_m"] >= 0.2),
             ],
         ),
-        ("laps", [(str(n), lambda p, n=n: p["laps"] == n) for n in (1, 2, 3)]),
+        ("laps", [(str(n), _is("laps", n)) for n in (1, 2, 3)]),
         ("frame", [("dark", lambda p: p["dark_frame"]), ("bright", lambda p: not p["dark_frame"])]),
         (
             "mixed pixels",
@@ -231,11 +236,11 @@ def _breakdown(rows: Sequence[dict[str, Any]]) -> list[str]:
         ),
         (
             "top edge",
-            [(k, lambda p, k=k: p["profile_top_edge"] == k) for k in ("square", "bevel", "round")],
+            [(k, _is("profile_top_edge", k)) for k in ("square", "bevel", "round")],
         ),
         (
             "bead",
-            [(k, lambda p, k=k: p["profile_bead"] == k) for k in ("none", "sealant", "gasket")],
+            [(k, _is("profile_bead", k)) for k in ("none", "sealant", "gasket")],
         ),
     ]
     lines = ["| parameter | pass rate by group |", "| --- | --- |"]
