@@ -283,8 +283,9 @@ class Scene:
     ``corners_window`` is the inner outline (CCW, window frame, m);
     ``window_from_odom`` = (x, y, θ) of the odom origin (the robot's first
     pose) in the window frame. ``profile`` is the frame's cross-section (None:
-    the box of ``frame_height_m`` × ``frame_width_m``); ``clutter_boxes`` are
-    opaque boxes (window frame) outside the frame.
+    the box of ``frame_height_m`` × ``frame_width_m``; with a profile those two
+    are set to its face height and top width); ``clutter_boxes`` are opaque
+    boxes (window frame) outside the frame.
     """
 
     corners_window: FloatArray
