@@ -406,15 +406,20 @@ def simulate(
     resolution: Annotated[
         float | None, typer.Option(help="scan resolution (deg) [default: 0.45]")
     ] = None,
+    world: Annotated[
+        str, typer.Option(help="default, or random: world SEED of the seeded world family")
+    ] = "default",
 ) -> None:
     """Simulate laps along a window frame and write an MCAP log with ground truth."""
     from wsr_gtsam.errors import ConfigError
-    from wsr_gtsam.sim.simulate import sim_config_from_options, simulate, write_simulation
+    from wsr_gtsam.sim.cli import simulate_config
+    from wsr_gtsam.sim.simulate import simulate, write_simulation
 
+    _choice(world, ("default", "random"), "--world")
     try:
-        cfg = sim_config_from_options(
-            window=window, polygon=polygon, laps=laps, direction=direction, noise=noise,
-            scene=scene, scan_resolution_deg=resolution,
+        cfg = simulate_config(
+            world=world, seed=seed, window=window, polygon=polygon, laps=laps,
+            direction=direction, noise=noise, scene=scene, resolution_deg=resolution,
         )  # fmt: skip
     except ConfigError as exc:
         raise typer.BadParameter(str(exc)) from None
