@@ -137,6 +137,12 @@ class AdjustConfig:
     solver: Literal["isam2", "lm", "plain"] = "lm"
     # variance floor added to odometry-model Σ (m², m², rad²) so a near-still edge stays PD
     odometry_floor: float = 1e-8
+    # loop term: "custom" is eq. 18 as a Python factor; "auto" uses two built-in factors
+    # where that is exact (S diagonal, r without translation; core/graph.py)
+    loop_factor: Literal["auto", "custom"] = "custom"
+    # iSAM2 elimination: QR for eq. 19's floored, ill-conditioned Σ; Cholesky otherwise
+    # (with a fall-back to QR on an indeterminate system)
+    isam2_qr: bool = True
 
 
 @dataclass(frozen=True)
@@ -349,6 +355,8 @@ def default_config() -> Config:
             between="odometry_model",
             r=(0.0, 0.0, 0.0),
             S=diag(0.03**2, 0.03**2, 0.1**2),
+            loop_factor="auto",
+            isam2_qr=False,
         ),
         loops=LoopConfig(gate="mahalanobis", confirm_m=0.2, verify_with_frame=True),
         scan=ScanConfig(min_cluster_points=1),

@@ -258,3 +258,31 @@ def test_linearised_pose_sigma_matches_a_monte_carlo_of_refits(name: str) -> Non
     _, _, _, dots, kps = lap_dots("rect_900x1800_ccw")
     with pytest.raises(InputError, match="covariances"):
         fit_window_mc(dots, kps, np.zeros((3, 3, 3)), CFG)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    p=st.tuples(
+        st.floats(-2, 2),
+        st.floats(-2, 2),
+        st.floats(-3.2, 3.2),
+        st.floats(0.2, 2),
+        st.floats(0.2, 2),
+    ),
+    seed=st.integers(0, 2**16),
+)
+def test_rectangle_jacobian_is_the_derivative_of_its_residuals(
+    p: tuple[float, float, float, float, float], seed: int
+) -> None:
+    """The fit's analytic Jacobian against central differences, and its residuals are
+    ``_rect_residuals`` value for value."""
+    from wsr_gtsam.core.shape import _numeric_jacobian, _rect_residuals, _RectModel
+
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(-3, 3, (200, 2))
+    edge = rng.integers(0, 4, 200)
+    pp = np.array(p)
+    model = _RectModel(xy, edge)
+    assert np.array_equal(model.residuals(pp), _rect_residuals(pp, xy, edge))
+    num = _numeric_jacobian(lambda t: _rect_residuals(t, xy, edge), pp, eps=1e-6)
+    assert np.allclose(model.jacobian(pp), num, atol=1e-7)

@@ -239,7 +239,7 @@ class Estimator:
         self.detector.add(kf.k, kf.ekf, d, sigma)
         new_loops = self.detector.loops[n_loops:]
         for loop in new_loops:
-            le = LoopEdge(loop.s, loop.e, np.array(loop.offset), self._S)
+            le = LoopEdge(loop.s, loop.e, np.array(loop.offset), self._S, adj.loop_factor)
             self.graph.loops.append(le)
             self.solver.add_loop(le)
             log.info("loop (%d, %d) closed, V = %.4f", loop.s, loop.e, loop.V)

@@ -15,15 +15,32 @@ residuals (SE(2) logarithm vs. vector difference).
 The loop factor's error is exactly ``g(x_s, x_e) − r`` of eq. 16/18: the
 world-frame difference, with the heading part taken as
 ``wrap(θ_e − θ_s − r_θ)`` (equal to ``wrap(θ_e − θ_s) − r_θ`` wherever that
-lies in (−π, π], and continuous where it would not). No built-in GTSAM factor
-expresses a world-frame difference of two poses, so it is a Python
-``CustomFactor``; only the few loop factors use it (the between chain is
-built-in), since each Python callback costs far more than a built-in factor.
+lies in (−π, π], and continuous where it would not). In its general form (any S,
+any r) it is a Python ``CustomFactor``, which costs a Python callback per
+linearisation. Where S is diagonal and r has no translation part (the ``default``
+preset: r = 0, S = diag(σ_x², σ_y², σ_θ²)) the same cost is an exact sum of two
+built-in factors (``loop_factors``):
+
+* ``FrobeniusBetweenFactorPose2(x_s, x_e, I)``: its error is the 9-vector
+  ``vec(T_e − T_s)`` of the 3×3 homogeneous matrices, whose entries 6, 7 are
+  ``t_e − t_s``, the world-frame translation difference. A diagonal noise model
+  with precisions ``1/σ_x², 1/σ_y²`` there and 0 on the other seven entries keeps
+  exactly ``½ (Δx²/σ_x² + Δy²/σ_y²)``.
+* ``BetweenFactorPose2(x_s, x_e, Pose2(0, 0, r_θ))`` with precisions
+  ``(0, 0, 1/σ_θ²)``: the heading entry of ``Log(Pose2(0, 0, r_θ)⁻¹ · x_s⁻¹ x_e)``
+  is ``wrap(θ_e − θ_s − r_θ)``, so it keeps ``½ wrap(θ_e − θ_s − r_θ)²/σ_θ²``.
+
+Summed, the cost is ``½ eᵀ S⁻¹ e`` with ``e = g(x_s, x_e) − r`` — equal, not just to
+first order. Their Jacobians with respect to the Pose2 retraction on the kept rows
+are ``∓diag(R(θ), 1)`` as the ``CustomFactor``'s, so the linearised systems (and
+the LM/iSAM2 steps) are the same too; the zero-precision rows add nothing. The
+``paper`` preset keeps the ``CustomFactor`` (``adjust.loop_factor = "custom"``).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 import gtsam
 import numpy as np
@@ -113,6 +130,8 @@ class LoopEdge:
     e: int
     r: FloatArray  # (3,)
     S: FloatArray  # (3, 3)
+    # "auto": the built-in pair where it is exact (see the module doc), else custom
+    form: Literal["auto", "custom"] = "auto"
 
 
 @dataclass
@@ -189,6 +208,38 @@ def loop_factor(edge: LoopEdge) -> gtsam.CustomFactor:
     return gtsam.CustomFactor(noise, [X(edge.s), X(edge.e)], err)
 
 
+def builtin_loop_exact(edge: LoopEdge) -> bool:
+    """True where the built-in pair of ``loop_factors`` is exactly the eq. 18 term:
+    S diagonal and positive, r without a translation part."""
+    S = np.asarray(edge.S, dtype=float)
+    r = np.asarray(edge.r, dtype=float)
+    return bool(
+        np.all(S == np.diag(np.diag(S))) and np.all(np.diag(S) > 0) and r[0] == 0 and r[1] == 0
+    )
+
+
+def loop_factors(edge: LoopEdge) -> list[gtsam.NonlinearFactor]:
+    """The loop term of ``edge`` as GTSAM factors: the built-in pair where it is exact
+    and ``edge.form`` allows it (module doc), else the one ``CustomFactor``."""
+    if edge.form == "custom" or not builtin_loop_exact(edge):
+        return [loop_factor(edge)]
+    var = np.diag(np.asarray(edge.S, dtype=float))
+    trans = np.zeros(9)
+    trans[6], trans[7] = 1.0 / var[0], 1.0 / var[1]
+    ks, ke = X(edge.s), X(edge.e)
+    return [
+        gtsam.FrobeniusBetweenFactorPose2(
+            ks, ke, gtsam.Pose2(), gtsam.noiseModel.Diagonal.Precisions(trans)
+        ),
+        gtsam.BetweenFactorPose2(
+            ks,
+            ke,
+            gtsam.Pose2(0.0, 0.0, float(edge.r[2])),
+            gtsam.noiseModel.Diagonal.Precisions(np.array([0.0, 0.0, 1.0 / var[2]])),
+        ),
+    ]
+
+
 def pose_values(poses: FloatArray, start: int = 0) -> gtsam.Values:
     """``Values`` holding ``Pose2`` rows of ``poses`` at keys X(start + i)."""
     v = gtsam.Values()
@@ -214,5 +265,6 @@ def to_gtsam(graph: PoseGraph) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values
     for e in graph.between:
         g.add(between_factor(e))
     for lp in graph.loops:
-        g.add(loop_factor(lp))
+        for f in loop_factors(lp):
+            g.add(f)
     return g, pose_values(graph.initial_array())

@@ -282,6 +282,44 @@ def _rect_residuals(p: FloatArray, xy: FloatArray, edge: npt.NDArray[np.int64]) 
     return np.select([edge == 0, edge == 1, edge == 2], [-v - b, u - a, v - b], -u - a)
 
 
+class _RectModel:
+    """Residuals of ``_rect_residuals`` and their analytic Jacobian for one edge assignment.
+
+    With σ = ±1 the edge's side of the centre, a dot on edge 1 or 3 has
+    ``r = σ u − a`` and one on edge 0 or 2 ``r = σ v − b``, where
+    ``u = c Δx + s Δy``, ``v = −s Δx + c Δy`` (c, s of φ; Δ from the centre). So
+    ``∂r/∂(c_x, c_y, φ, a, b)`` is ``(−σc, −σs, σv, −1, 0)`` on edges 1, 3 and
+    ``(σs, −σc, −σu, 0, −1)`` on edges 0, 2 (∂u/∂φ = v, ∂v/∂φ = −u). Every residual
+    depends on all five parameters but a or b, so the Jacobian is dense (P, 5).
+    """
+
+    def __init__(self, xy: FloatArray, edge: npt.NDArray[np.int64]) -> None:
+        self.x, self.y = xy[:, 0], xy[:, 1]
+        self.on_u = (edge == 1) | (edge == 3)
+        self.sign = np.where((edge == 1) | (edge == 2), 1.0, -1.0)
+        self.J = np.empty((len(xy), 5))
+        self.J[:, 3] = np.where(self.on_u, -1.0, 0.0)
+        self.J[:, 4] = np.where(self.on_u, 0.0, -1.0)
+
+    def _uv(self, p: FloatArray) -> tuple[float, float, FloatArray, FloatArray]:
+        c, s = np.cos(p[2]), np.sin(p[2])
+        dx, dy = self.x - p[0], self.y - p[1]
+        return c, s, c * dx + s * dy, -s * dx + c * dy
+
+    def residuals(self, p: FloatArray) -> FloatArray:
+        """Equal to ``_rect_residuals(p, xy, edge)``, value for value."""
+        _c, _s, u, v = self._uv(p)
+        return np.where(self.on_u, self.sign * u - p[3], self.sign * v - p[4])
+
+    def jacobian(self, p: FloatArray) -> FloatArray:
+        c, s, u, v = self._uv(p)
+        sg, on_u, J = self.sign, self.on_u, self.J
+        J[:, 0] = np.where(on_u, -sg * c, sg * s)
+        J[:, 1] = np.where(on_u, -sg * s, -sg * c)
+        J[:, 2] = np.where(on_u, sg * v, -sg * u)
+        return J.copy()
+
+
 def _peak_pair(pos: FloatArray, weight: FloatArray, min_sep: float) -> tuple[float, float]:
     """The two heaviest peaks (≥ ``min_sep`` apart) of a weighted 1-D density, sorted.
 
@@ -339,10 +377,11 @@ def _rect_refine(
         if res is not None and np.array_equal(new_edge, edge):
             break
         edge = new_edge
+        model = _RectModel(xy, edge)
         res = least_squares(
-            _rect_residuals,
+            model.residuals,
             p,
-            args=(xy, edge),
+            jac=model.jacobian,
             loss="cauchy",
             f_scale=config.loss_scale_m,
             x_scale=np.array([0.1, 0.1, 0.1, 0.1, 0.1]),
@@ -471,10 +510,11 @@ def _segment_edges(xy: FloatArray, config: ShapeConfig) -> list[_Edge]:
     graph = coo_matrix((np.ones(int(ok.sum())), (i[ok], j[ok])), shape=(n, n))
     n_comp, labels = connected_components(graph, directed=False)
     pieces: list[_Edge] = []
-    for c in range(n_comp):
-        sel = pts[labels == c]
-        if len(sel) < 3:
-            continue
+    # Points of each component in their original order (a stable sort by label), at once.
+    by_label = np.argsort(labels, kind="stable")
+    bounds = np.concatenate([[0], np.cumsum(np.bincount(labels, minlength=n_comp))])
+    for c in np.flatnonzero(np.diff(bounds) >= 3):
+        sel = pts[by_label[bounds[c] : bounds[c + 1]]]
         phi, rho, s0, s1 = _line_fit(sel)
         if s1 - s0 < 0.3 * config.min_edge_m:
             continue
@@ -977,6 +1017,7 @@ def _pose_sensitivity(
         def resid(t: FloatArray) -> FloatArray:
             return _rect_residuals(t, xy, edge_of)
 
+        J = _RectModel(xy, edge_of).jacobian(theta)  # (P, 5)
         c, sn = np.cos(theta[2]), np.sin(theta[2])
         # ∂r/∂p per edge of _rect_residuals: 0: −v, 1: +u, 2: +v, 3: −u
         normals = np.array([[sn, -c], [c, sn], [-sn, c], [-c, -sn]])
@@ -992,8 +1033,8 @@ def _pose_sensitivity(
         def resid(t: FloatArray) -> FloatArray:
             return _poly_residuals(t, xy, edge_of)
 
+        J = _poly_jacobian(theta.reshape(-1, 2), xy, edge_of)  # (P, 2M)
         n_i = np.stack([np.cos(phi[edge_of]), np.sin(phi[edge_of])], axis=1)
-    J = _numeric_jacobian(resid, theta)  # (P, n)
     r = resid(theta)
     w = 1.0 / (1.0 + (r / scale) ** 2)  # Cauchy IRLS weight
     H = (J * w[:, None]).T @ J

@@ -19,7 +19,7 @@ from wsr_gtsam.core.graph import (
     PoseGraph,
     X,
     between_factor,
-    loop_factor,
+    loop_factors,
     pose_values,
     prior_factor,
     to_gtsam,
@@ -147,7 +147,8 @@ class IncrementalSolver:
 
     def add_loop(self, edge: LoopEdge) -> None:
         self._hand_over_chain()
-        self._factors.add(loop_factor(edge))
+        for f in loop_factors(edge):
+            self._factors.add(f)
 
     def add_factors(self, factors: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
         """Any other factors/new variables (e.g. the frame-aware window terms)."""
@@ -257,6 +258,32 @@ class IncrementalSolver:
         return max_iterations
 
 
+LM_STEP_TOL = 1e-5  # m and rad: LM stops once no pose moves more than this in a step
+
+
+def lm_until_still(
+    opt: gtsam.LevenbergMarquardtOptimizer, max_iterations: int, step_tol: float = LM_STEP_TOL
+) -> gtsam.Values:
+    """Iterate ``opt`` until the largest tangent step of any variable is below ``step_tol``
+    (m for translations, rad for headings) or ``max_iterations`` are done.
+
+    The stop is on the answer, not on the cost: a relative cost decrease of 1e-14 (what
+    the error tolerances had to be set to for sub-0.01 mm answers) costs iterations that
+    move nothing, and on other graphs a looser cost tolerance stops early. LM converges
+    quadratically near the minimum, so what is left after a step below ``step_tol`` is far
+    below it. An iteration that finds no better point (its step rejected) also ends it.
+    """
+    prev = gtsam.Values(opt.values())  # a copy: values() refers to the optimizer's state
+    for _ in range(max_iterations):
+        opt.iterate()
+        cur = gtsam.Values(opt.values())
+        step = cur.localCoordinates(prev).vector()
+        prev = cur
+        if step.size == 0 or float(np.max(np.abs(step))) < step_tol:
+            break
+    return prev
+
+
 def solve_lm(
     graph: PoseGraph,
     initial: FloatArray | None = None,
@@ -264,7 +291,8 @@ def solve_lm(
     covariances: bool = True,
     max_iterations: int = 100,
 ) -> Solution:
-    """Batch Levenberg–Marquardt over the whole graph, started from the EKF estimates."""
+    """Batch Levenberg–Marquardt over the whole graph, started from the EKF estimates,
+    until the poses stop moving (``lm_until_still``)."""
     if graph.n == 0:
         raise EstimationError("pose graph is empty: no keyframes")
     g, values = to_gtsam(graph)
@@ -272,10 +300,8 @@ def solve_lm(
         values = pose_values(initial)
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(max_iterations)
-    params.setRelativeErrorTol(1e-14)
-    params.setAbsoluteErrorTol(1e-16)
     opt = gtsam.LevenbergMarquardtOptimizer(g, values, params)
-    result = opt.optimize()
+    result = lm_until_still(opt, max_iterations)
     poses = values_to_poses(result, graph.n)
     if covariances:
         m = gtsam.Marginals(g, result)
