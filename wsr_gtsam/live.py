@@ -1037,8 +1037,6 @@ class LiveRunner:
                 f"iSAM2 could not be rebuilt after a failure at keyframe {k}: {again}"
             ) from None
         est.solver = solver
-        # the estimator carries its newest optimised pose forward as the next initial guess
-        est._last_opt = sol.poses[-1].copy()
         self._recoveries += 1
         log.warning(
             "iSAM2 rebuilt from the LM solution (%d keyframes, %d loops) in %.1f ms",

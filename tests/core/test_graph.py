@@ -144,5 +144,5 @@ def test_to_gtsam_total_error_is_half_paper_cost_near_minimum() -> None:
         g.between.append(BetweenEdge(a, a + 1, d, sig))
     g.loops.append(LoopEdge(0, 2, np.zeros(3), np.eye(3) * 10.0))
     fg, vals = to_gtsam(g)
-    assert fg.size() == 4
+    assert fg.size() == 5  # prior, two between factors, the loop term's built-in pair
     assert np.isclose(2 * fg.error(vals), paper_cost(g, poses), rtol=1e-2)

@@ -7,7 +7,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from wsr_gtsam.core.graph import X, LoopEdge, builtin_loop_exact, loop_factor, loop_factors
+from wsr_gtsam.core.graph import LoopEdge, X, builtin_loop_exact, loop_factor, loop_factors
 
 coord = st.floats(-50.0, 50.0, allow_nan=False)
 angle = st.floats(-3.5, 3.5, allow_nan=False)

@@ -53,7 +53,7 @@ from wsr_gtsam.core.graph import (
 )
 from wsr_gtsam.core.keyframes import Keyframe, KeyframeSelector
 from wsr_gtsam.core.loops import LoopDetector
-from wsr_gtsam.core.model import compose, relative_pose
+from wsr_gtsam.core.model import relative_pose
 from wsr_gtsam.core.plain import solve_plain
 from wsr_gtsam.core.solvers import IncrementalSolver, Solution, solve_lm
 from wsr_gtsam.errors import ConfigError, EstimationError, InputError
@@ -101,7 +101,7 @@ class Estimator:
         self.selector = KeyframeSelector(config.keyframes)
         self.detector = LoopDetector(config.loops, config.adjust)
         self.graph = PoseGraph(prior_cov=as_array(config.adjust.K))
-        self.solver = IncrementalSolver()
+        self.solver = IncrementalSolver(qr=config.adjust.isam2_qr)
         self.keyframes: list[Keyframe] = []
         self.imu: list[Imu] = []
         self.truth: list[TruePose] = []
@@ -120,7 +120,6 @@ class Estimator:
         self._counts = {"cmd_vel": 0, "odom": 0, "imu": 0, "scan": 0, "ground_truth": 0}
         self._scans: deque[Scan] = deque()
         self._handler: ScanHandler | None = None
-        self._last_opt = np.zeros(3)
 
     # ------------------------------------------------------------------ input
 
@@ -218,7 +217,6 @@ class Estimator:
         if kf.k == 0:
             self.graph.prior_mean = kf.ekf.copy()
             self.solver.add_prior(self.graph)
-            self._last_opt = kf.ekf.copy()
             self.detector.add(0, kf.ekf)
             self.keyframes.append(kf)
             self.solver.update()
@@ -232,9 +230,9 @@ class Estimator:
         edge = BetweenEdge(a.k, kf.k, d, sigma, floored)
         self.graph.between.append(edge)
         self.keyframes.append(kf)
-        # initial guess: the latest optimised pose carried forward by the edge
-        self._last_opt = compose(self._last_opt, d)
-        self.solver.add_between(edge, self._last_opt)
+        # no initial guess: the solver takes the current estimate of a carried forward by
+        # the edge, read only if it needs one (a held-back leaf enters at its exact MAP)
+        self.solver.add_between(edge)
         n_loops = len(self.detector.loops)
         self.detector.add(kf.k, kf.ekf, d, sigma)
         new_loops = self.detector.loops[n_loops:]
@@ -244,8 +242,6 @@ class Estimator:
             self.solver.add_loop(le)
             log.info("loop (%d, %d) closed, V = %.4f", loop.s, loop.e, loop.V)
         self.solver.update()
-        if new_loops:
-            self._last_opt = self.solver.pose(kf.k)
 
     def _flush_scans(self) -> None:
         if self._handler is None or not len(self._t):

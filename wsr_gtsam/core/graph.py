@@ -213,9 +213,8 @@ def builtin_loop_exact(edge: LoopEdge) -> bool:
     S diagonal and positive, r without a translation part."""
     S = np.asarray(edge.S, dtype=float)
     r = np.asarray(edge.r, dtype=float)
-    return bool(
-        np.all(S == np.diag(np.diag(S))) and np.all(np.diag(S) > 0) and r[0] == 0 and r[1] == 0
-    )
+    diagonal = bool(np.all(np.diag(np.diag(S)) == S)) and bool(np.all(np.diag(S) > 0))
+    return diagonal and r[0] == 0.0 and r[1] == 0.0
 
 
 def loop_factors(edge: LoopEdge) -> list[gtsam.NonlinearFactor]:

@@ -7,6 +7,8 @@ pose, θ), as GTSAM reports them.
 
 from __future__ import annotations
 
+import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import gtsam
@@ -28,6 +30,8 @@ from wsr_gtsam.core.graph import (
 from wsr_gtsam.errors import EstimationError
 
 FloatArray = npt.NDArray[np.float64]
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -64,30 +68,35 @@ class IncrementalSolver:
     def __init__(
         self,
         relinearize_threshold: float = 0.1,
-        relinearize_skip: int = 1,
+        relinearize_skip: int = 10,
         max_deferred: int = 500,
-        qr: bool = True,
+        qr: bool = False,
     ) -> None:
-        """``relinearize_skip`` counts iSAM2 updates, which are rare with the leaf chain
-        held back (at loops and reads), so every one checks for relinearization.
+        """``relinearize_threshold``/``relinearize_skip`` as GTSAM's defaults (0.1, every
+        10th update checks for relinearization): with the leaf chain held back, updates
+        come at loops, so a check at every one (``skip = 1``) relinearizes mostly what
+        hardly moved; ``benchmarks/isam2_city.py`` measures both.
 
-        ``qr``: QR rather than Cholesky elimination. The ``paper`` preset's eq. 19 Σ is
-        floored at ``adjust.eigen_floor`` (σ ≈ 0.03 mm) in one or two directions while
-        another is ~1.4 mm (cond(Σ) up to ~1e4), against a loop term of information
-        0.1: Cholesky squares that conditioning and threw "Indeterminant linear
-        system" on a 9,200-keyframe paper run (x9090, at a 4,700-keyframe loop); QR
-        works on the square-root factor and does not."""
+        ``qr``: QR rather than Cholesky elimination, for the ``paper`` preset
+        (``adjust.isam2_qr``). Its eq. 19 Σ is floored at ``adjust.eigen_floor``
+        (σ ≈ 0.03 mm) in one or two directions while another is ~1.4 mm (cond(Σ) up to
+        ~1e4), against a loop term of information 0.1: Cholesky squares that
+        conditioning and throws "Indeterminant linear system" on long paper runs; QR
+        works on the square-root factor and does not. Cholesky is about 1.6 times
+        faster where it works. When Cholesky does throw, the solver rebuilds itself
+        with QR from every factor so far and carries on (``n_fallbacks``)."""
         if max_deferred < 0:
             raise EstimationError(f"IncrementalSolver: max_deferred {max_deferred} < 0")
-        params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(relinearize_threshold)
-        params.relinearizeSkip = relinearize_skip
-        if qr:
-            params.factorization = gtsam.ISAM2Params.Factorization.QR
-        self._isam = gtsam.ISAM2(params)
+        self._threshold = relinearize_threshold
+        self._skip = relinearize_skip
+        self.qr = qr
+        self._isam = gtsam.ISAM2(self._params())
         self.max_deferred = max_deferred
         self._factors = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
+        # every factor and initial value handed to iSAM2, for the QR fall-back
+        self._all_factors = gtsam.NonlinearFactorGraph()
+        self._all_values = gtsam.Values()
         # held-back leaf chain: keyframes anchor+1 … n−1, their factors and guesses
         self._chain_factors: list[gtsam.BetweenFactorPose2] = []
         self._chain_rel: list[gtsam.Pose2] = []  # anchor⁻¹ ∘ x_k at the measurements
@@ -95,7 +104,16 @@ class IncrementalSolver:
         self.n = 0
         self.n_updates = 0  # update() calls that brought something new
         self.n_isam_updates = 0  # of which reached iSAM2
+        self.n_fallbacks = 0  # Cholesky failures answered by a rebuild with QR
         self._seen = 0  # held-back keyframes at the last update()
+
+    def _params(self) -> gtsam.ISAM2Params:
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(self._threshold)
+        params.relinearizeSkip = self._skip
+        if self.qr:
+            params.factorization = gtsam.ISAM2Params.Factorization.QR
+        return params
 
     @property
     def isam(self) -> gtsam.ISAM2:
@@ -120,11 +138,13 @@ class IncrementalSolver:
         self._values.insert(X(0), gtsam.Pose2(m[0], m[1], m[2]))
         self.n = max(self.n, 1)
 
-    def add_between(self, edge: BetweenEdge, initial_b: FloatArray) -> None:
+    def add_between(self, edge: BetweenEdge, initial_b: FloatArray | None = None) -> None:
         """Between factor a → b and the initial guess of the new vertex b.
 
         A held-back leaf does not need ``initial_b``: it enters iSAM2 at its exact MAP
-        (the anchor's estimate composed with the chain's measurements)."""
+        (the anchor's estimate composed with the chain's measurements). Without
+        ``initial_b`` another vertex starts at a's current estimate composed with d, read
+        only then."""
         factor = between_factor(edge)
         # a leaf off the chain end, with iSAM2 holding every keyframe before the chain
         leaf = (
@@ -142,8 +162,22 @@ class IncrementalSolver:
         else:
             self._hand_over_chain()
             self._factors.add(factor)
-            self._values.insert(X(edge.b), gtsam.Pose2(initial_b[0], initial_b[1], initial_b[2]))
+            if initial_b is None:
+                d = gtsam.Pose2(edge.d[0], edge.d[1], edge.d[2])
+                guess = self._current(edge.a).compose(d)
+            else:
+                guess = gtsam.Pose2(initial_b[0], initial_b[1], initial_b[2])
+            self._values.insert(X(edge.b), guess)
         self.n = max(self.n, edge.b + 1)
+
+    def _current(self, k: int) -> gtsam.Pose2:
+        """Keyframe k's current value: queued guess, held-back chain or iSAM2 estimate."""
+        if self._values.exists(X(k)):
+            return self._values.atPose2(X(k))
+        if self._chain_rel and self._anchor < k < self.n:
+            a = self._isam.calculateEstimatePose2(X(self._anchor))
+            return a.compose(self._chain_rel[k - self._anchor - 1])
+        return self._isam.calculateEstimatePose2(X(k))
 
     def add_loop(self, edge: LoopEdge) -> None:
         self._hand_over_chain()
@@ -185,13 +219,17 @@ class IncrementalSolver:
             self._isam_update(1, False)
 
     def _isam_update(self, iterations: int, force_relinearize: bool) -> None:
-        self._isam.update(self._factors, self._values)
-        self.n_isam_updates += 1
+        factors, values = self._factors, self._values
+        self._all_factors.push_back(factors)
+        self._all_values.insert(values)
         self._factors = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
+        self._guarded(lambda: self._isam.update(factors, values))
+        self.n_isam_updates += 1
         self._anchor = self.n - 1
         self._seen = 0
-        for _ in range(iterations - 1):
+
+        def again() -> None:
             if force_relinearize:
                 p = gtsam.ISAM2UpdateParams()
                 p.force_relinearize = True
@@ -199,16 +237,33 @@ class IncrementalSolver:
             else:
                 self._isam.update()
 
+        for _ in range(iterations - 1):
+            self._guarded(again)
+
+    def _guarded(self, step: Callable[[], object]) -> None:
+        """Run an iSAM2 step; on Cholesky's indeterminate-system error rebuild with QR."""
+        try:
+            step()
+        except RuntimeError as exc:
+            if self.qr or "ndetermina" not in str(exc):
+                raise
+            log.warning(
+                "iSAM2: Cholesky found the system indeterminate (%s); rebuilding with QR",
+                str(exc).strip().splitlines()[0],
+            )
+            self.qr = True
+            self.n_fallbacks += 1
+            self._isam = gtsam.ISAM2(self._params())
+            self._isam.update(self._all_factors, self._all_values)
+            self._isam.update()  # relinearize past the initial guesses
+
     def pose(self, k: int) -> FloatArray:
         """Current estimate of keyframe k (cheap: one back-substitution path; a held-back
         keyframe is its anchor's estimate composed with the chain's measurements)."""
         if self._factors.size() or self._values.size():
             self.flush()  # (the chain is empty whenever something else is queued)
-        if self._chain_rel and self._anchor < k < self.n:
-            a = self._isam.calculateEstimatePose2(X(self._anchor))
-            p = a.compose(self._chain_rel[k - self._anchor - 1])
-        else:  # iSAM2's own estimate: a held-back leaf chain does not change it
-            p = self._isam.calculateEstimatePose2(X(k))
+        # iSAM2's own estimate: a held-back leaf chain does not change it
+        p = self._current(k)
         return np.array([p.x(), p.y(), p.theta()])
 
     def poses(self) -> FloatArray:
@@ -243,6 +298,8 @@ class IncrementalSolver:
         params.setRelinearizeThreshold(0.0)
         params.relinearizeSkip = 1
         params.setOptimizationParams(gtsam.ISAM2GaussNewtonParams(0.0))
+        if self.qr:
+            params.factorization = gtsam.ISAM2Params.Factorization.QR
         fresh = gtsam.ISAM2(params)
         fresh.update(self.isam.getFactorsUnsafe(), self.isam.calculateBestEstimate())
         self.isam = fresh
@@ -258,7 +315,7 @@ class IncrementalSolver:
         return max_iterations
 
 
-LM_STEP_TOL = 1e-5  # m and rad: LM stops once no pose moves more than this in a step
+LM_STEP_TOL = 1e-6  # m and rad: LM stops once no pose moves more than this in a step
 
 
 def lm_until_still(
