@@ -149,3 +149,171 @@ def run_pipeline(path: Path, *, preset_name: str = "paper", repeats: int = 1) ->
         repeats=len(runs),
         corner_rms_m=info["corner_rms_m"],  # type: ignore[arg-type]
     )
+
+
+# --------------------------------------------------------------------------- `wsr optimize`
+
+CLI_STAGES = ("index", "read_and_estimate", "solve", "window_graph", "shape", "write")
+
+
+@dataclass
+class CliRun:
+    """One ``wsr optimize`` run, timed from outside: wall seconds (process start to exit,
+    imports included) and the stage seconds it printed."""
+
+    code: str
+    preset: str
+    laps: int
+    n_keyframes: int
+    log_duration_s: float
+    read_decode_s: float
+    wall_s: float
+    stage_s: dict[str, float]
+
+
+def read_decode_s(path: Path) -> float:
+    """Seconds to read and decode every record of ``path`` (the floor of any pipeline)."""
+    cfg = preset("default")
+    t0 = time.perf_counter()
+    with LogReader(path, cfg.topics) as reader:
+        n = sum(1 for _ in reader.records())
+    dt = time.perf_counter() - t0
+    if n == 0:
+        raise EstimationError(f"{path.name}: no records")
+    return dt
+
+
+def _parse_timings(stdout: str) -> dict[str, float]:
+    line = next((ln for ln in stdout.splitlines() if ln.startswith("timings:")), None)
+    if line is None:
+        raise EstimationError("wsr optimize printed no timings line")
+    out: dict[str, float] = {}
+    for part in line.removeprefix("timings:").split(","):
+        name, value, _unit = part.split()
+        out[name] = float(value)
+    return out
+
+
+def run_cli(
+    path: Path,
+    preset_name: str,
+    out_dir: Path,
+    code_dir: Path,
+    python: str,
+    env_extra: dict[str, str],
+) -> tuple[float, dict[str, float], dict[str, object]]:
+    """``wsr optimize path --preset ...`` run from ``code_dir``: wall s, stage s, window.json."""
+    import json
+    import os
+    import subprocess
+
+    env = {**os.environ, "PYTHONPATH": str(code_dir), "COLUMNS": "400", **env_extra}
+    cmd = [python, "-m", "wsr_gtsam.cli", "optimize", str(path), "--preset", preset_name]
+    cmd += ["--out", str(out_dir)]
+    t0 = time.perf_counter()
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
+    wall = time.perf_counter() - t0
+    if done.returncode != 0:
+        raise EstimationError(f"wsr optimize {path.name} failed: {done.stderr.strip()[-300:]}")
+    info = json.loads((out_dir / "window.json").read_text())
+    return wall, _parse_timings(done.stdout), info
+
+
+def fitted_exponent(n: list[float], t: list[float]) -> float:
+    """Slope of log t against log n (least squares): t ∝ n^slope."""
+    if len(n) < 2:
+        return float("nan")
+    return float(np.polyfit(np.log(n), np.log(t), 1)[0])
+
+
+def cli_table(runs: list[CliRun]) -> str:
+    """Markdown: one row per (code, preset, laps), then the fitted exponents."""
+    lines = [
+        "| code | preset | laps | keyframes | log s | read+decode s | wall s | "
+        + " | ".join(f"{s} s" for s in CLI_STAGES)
+        + " | × real time | wall / read+decode |",
+        "| --- | --- | --- | --- | --- | --- | --- | "
+        + " | ".join("---" for _ in CLI_STAGES)
+        + " | --- | --- |",
+    ]
+    for r in runs:
+        stages = " | ".join(f"{r.stage_s.get(s, 0.0):.2f}" for s in CLI_STAGES)
+        lines.append(
+            f"| {r.code} | {r.preset} | {r.laps} | {r.n_keyframes} | {r.log_duration_s:.0f} | "
+            f"{r.read_decode_s:.2f} | {r.wall_s:.2f} | {stages} | "
+            f"{r.log_duration_s / r.wall_s:.0f} | {r.wall_s / r.read_decode_s:.1f} |"
+        )
+    lines += ["", "Fitted exponent of time against keyframes (t ∝ N^p), 3 laps and more:", ""]
+    lines += ["| code | preset | wall | window_graph | shape | read_and_estimate |"]
+    lines += ["| --- | --- | --- | --- | --- | --- |"]
+    for code in dict.fromkeys(r.code for r in runs):
+        for p in dict.fromkeys(r.preset for r in runs):
+            sel = [r for r in runs if r.code == code and r.preset == p and r.laps >= 3]
+            n = [float(r.n_keyframes) for r in sel]
+
+            def ex(vals: list[float], _n: list[float] = n) -> str:
+                ok = [(a, b) for a, b in zip(_n, vals, strict=True) if b > 0]
+                if len(ok) < 2:
+                    return "–"
+                return f"{fitted_exponent([a for a, _ in ok], [b for _, b in ok]):.2f}"
+
+            lines.append(
+                f"| {code} | {p} | {ex([r.wall_s for r in sel])} | "
+                f"{ex([r.stage_s.get('window_graph', 0.0) for r in sel])} | "
+                f"{ex([r.stage_s.get('shape', 0.0) for r in sel])} | "
+                f"{ex([r.stage_s.get('read_and_estimate', 0.0) for r in sel])} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    """Time ``wsr optimize`` on simulated logs of several lengths, both presets."""
+    import argparse
+    import platform
+    import sys
+    import tempfile
+
+    from benchmarks.provenance import code_version
+
+    ap = argparse.ArgumentParser(description="time `wsr optimize` itself, stage by stage")
+    ap.add_argument("--laps", default="1,3,10,30")
+    ap.add_argument("--presets", default="default,paper")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument(
+        "--compare", default="", help="NAME=DIR: also run the code in DIR (same logs, same run)"
+    )
+    ap.add_argument(
+        "--out", default=str(Path(__file__).resolve().parent / "results" / "pipeline_cli.md")
+    )
+    a = ap.parse_args()
+    here = Path(__file__).resolve().parents[1]
+    codes = [(code_version(), here)]
+    if a.compare:
+        name, _, d = a.compare.partition("=")
+        codes.insert(0, (name, Path(d)))
+    runs: list[CliRun] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for laps in [int(x) for x in a.laps.split(",") if x]:
+            path = make_log(Path(tmp) / f"laps{laps}.mcap", laps, seed=a.seed)
+            for p in a.presets.split(","):
+                for code, d in codes:  # interleaved: each log, each preset, each code in turn
+                    rd = read_decode_s(path)
+                    wall, stages, info = run_cli(path, p, Path(tmp) / "out", d, sys.executable, {})
+                    dur = (int(info["end_stamp_ns"]) - int(info["start_stamp_ns"])) * 1e-9  # type: ignore[call-overload]
+                    kf = info["keyframes"]
+                    r = CliRun(code, p, laps, len(kf) if isinstance(kf, list) else int(kf),  # type: ignore[call-overload]
+                               dur, rd, wall, stages)  # fmt: skip
+                    runs.append(r)
+                    print(cli_table([r]).splitlines()[2], flush=True)
+    text = (
+        "# `wsr optimize` end to end\n\n"
+        f"{platform.processor() or platform.machine()}, simulated paper-window logs "
+        f"(seed {a.seed}, 30 Hz odometry, 10 Hz scans), one run each, interleaved.\n\n"
+        + cli_table(runs)
+    )
+    Path(a.out).write_text(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()

@@ -24,6 +24,7 @@ written, so a failure leaves the folder as it was.
 from __future__ import annotations
 
 import csv
+import io
 import json
 import logging
 import math
@@ -302,17 +303,24 @@ def write_frame_dots(path: str | Path, dots_by_stage: Mapping[str, DotsLike]) ->
                 )
             if not np.all(np.isfinite(xy)):
                 raise ResultError(f"{p}: stage {stage!r}: a frame dot is not finite")
-            for i in range(len(xy)):
-                w.writerow(
-                    (
-                        stage,
-                        int(st[i]),
-                        int(kf[i]),
-                        int(sd[i]),
-                        repr(float(xy[i, 0])),
-                        repr(float(xy[i, 1])),
+            # The rows csv.writer would write (numbers never need quoting), formatted at
+            # once: str of the integers, repr of the floats (shortest round-trip form).
+            lead = io.StringIO()
+            csv.writer(lead, lineterminator="").writerow((stage, ""))
+            prefix = lead.getvalue()
+            f.writelines(
+                [
+                    f"{prefix}{a},{b},{c},{x!r},{y!r}\n"
+                    for a, b, c, x, y in zip(
+                        st.tolist(),
+                        kf.tolist(),
+                        sd.tolist(),
+                        xy[:, 0].tolist(),
+                        xy[:, 1].tolist(),
+                        strict=True,
                     )
-                )
+                ]
+            )
     return p
 
 
