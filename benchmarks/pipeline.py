@@ -205,18 +205,24 @@ def run_cli(
     """``wsr optimize path --preset ...`` run from ``code_dir``: wall s, stage s, window.json."""
     import json
     import os
+    import resource
     import subprocess
 
     env = {**os.environ, "PYTHONPATH": str(code_dir), "COLUMNS": "400", **env_extra}
     cmd = [python, "-m", "wsr_gtsam.cli", "optimize", str(path), "--preset", preset_name]
     cmd += ["--out", str(out_dir)]
     t0 = time.perf_counter()
+    c0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
     wall = time.perf_counter() - t0
+    c1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (c1.ru_utime - c0.ru_utime) + (c1.ru_stime - c0.ru_stime)
     if done.returncode != 0:
         raise EstimationError(f"wsr optimize {path.name} failed: {done.stderr.strip()[-300:]}")
     info = json.loads((out_dir / "window.json").read_text())
-    return wall, _parse_timings(done.stdout), info
+    stages = _parse_timings(done.stdout)
+    stages["cpu"] = cpu
+    return wall, stages, info
 
 
 def fitted_exponent(n: list[float], t: list[float]) -> float:
@@ -231,21 +237,22 @@ def cli_table(runs: list[CliRun]) -> str:
     lines = [
         "| code | preset | laps | keyframes | log s | read+decode s | wall s | "
         + " | ".join(f"{s} s" for s in CLI_STAGES)
-        + " | × real time | wall / read+decode |",
+        + " | process CPU s | × real time | wall / read+decode |",
         "| --- | --- | --- | --- | --- | --- | --- | "
         + " | ".join("---" for _ in CLI_STAGES)
-        + " | --- | --- |",
+        + " | --- | --- | --- |",
     ]
     for r in runs:
         stages = " | ".join(f"{r.stage_s.get(s, 0.0):.2f}" for s in CLI_STAGES)
         lines.append(
             f"| {r.code} | {r.preset} | {r.laps} | {r.n_keyframes} | {r.log_duration_s:.0f} | "
-            f"{r.read_decode_s:.2f} | {r.wall_s:.2f} | {stages} | "
+            f"{r.read_decode_s:.2f} | {r.wall_s:.2f} | {stages} | {r.stage_s.get('cpu', 0.0):.1f} "
+            f"| "
             f"{r.log_duration_s / r.wall_s:.0f} | {r.wall_s / r.read_decode_s:.1f} |"
         )
     lines += ["", "Fitted exponent of time against keyframes (t ∝ N^p), 3 laps and more:", ""]
-    lines += ["| code | preset | wall | window_graph | shape | read_and_estimate |"]
-    lines += ["| --- | --- | --- | --- | --- | --- |"]
+    lines += ["| code | preset | wall | process CPU | window_graph | shape | read_and_estimate |"]
+    lines += ["| --- | --- | --- | --- | --- | --- | --- |"]
     for code in dict.fromkeys(r.code for r in runs):
         for p in dict.fromkeys(r.preset for r in runs):
             sel = [r for r in runs if r.code == code and r.preset == p and r.laps >= 3]
@@ -259,6 +266,7 @@ def cli_table(runs: list[CliRun]) -> str:
 
             lines.append(
                 f"| {code} | {p} | {ex([r.wall_s for r in sel])} | "
+                f"{ex([r.stage_s.get('cpu', 0.0) for r in sel])} | "
                 f"{ex([r.stage_s.get('window_graph', 0.0) for r in sel])} | "
                 f"{ex([r.stage_s.get('shape', 0.0) for r in sel])} | "
                 f"{ex([r.stage_s.get('read_and_estimate', 0.0) for r in sel])} |"
@@ -282,6 +290,7 @@ def main() -> None:
     ap.add_argument(
         "--compare", default="", help="NAME=DIR: also run the code in DIR (same logs, same run)"
     )
+    ap.add_argument("--compare-presets", default="default", help="presets to run DIR's code on")
     ap.add_argument(
         "--out", default=str(Path(__file__).resolve().parent / "results" / "pipeline_cli.md")
     )
@@ -297,6 +306,8 @@ def main() -> None:
             path = make_log(Path(tmp) / f"laps{laps}.mcap", laps, seed=a.seed)
             for p in a.presets.split(","):
                 for code, d in codes:  # interleaved: each log, each preset, each code in turn
+                    if d != here and p not in a.compare_presets.split(","):
+                        continue
                     rd = read_decode_s(path)
                     wall, stages, info = run_cli(path, p, Path(tmp) / "out", d, sys.executable, {})
                     dur = (int(info["end_stamp_ns"]) - int(info["start_stamp_ns"])) * 1e-9  # type: ignore[call-overload]

@@ -1,8 +1,8 @@
 """The window's shape from its frame dots (pure geometry, odom frame, metres).
 
-Two models, both fitted with ``scipy.optimize.least_squares`` and a robust loss
-(Cauchy, scale ``ShapeConfig.loss_scale_m``) so that isolated dots and clutter do
-not pull them:
+Two models, both fitted under a robust loss (Cauchy, scale ``ShapeConfig.loss_scale_m``)
+so that isolated dots and clutter do not pull them — the rectangle by Levenberg–Marquardt
+with its analytic Jacobian (``_cauchy_lm``), the polygon's lines by closed-form IRLS:
 
 * **rectangle** — centre, heading, two side lengths (5 parameters). Each dot is
   assigned to its nearest edge; its residual is its signed distance to that
@@ -43,14 +43,15 @@ Uncertainty (``uncertainty_method`` says which was used):
 
 from __future__ import annotations
 
+import hashlib
 import logging
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
-from scipy.optimize import least_squares
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
@@ -146,6 +147,33 @@ def _local_directions(pts: FloatArray, radius: float) -> tuple[FloatArray, Float
     lin = np.where(tr > 0, root / np.maximum(tr, 1e-300), 0.0)
     lin = np.where(w.sum(axis=1) >= 3, lin, 0.0)
     return alpha, lin
+
+
+_THINNED: dict[tuple[bytes, float, float], tuple[FloatArray, FloatArray, FloatArray]] = {}
+_THINNED_LOCK = threading.Lock()
+
+
+def _thinned_directions(
+    xy: FloatArray, cell: float, radius: float
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """``_voxel(xy, cell)`` and its ``_local_directions(·, radius)``, kept (read-only) for
+    the last few inputs: the rectangle's start and both polygon searches of one scale
+    ask for the same."""
+    digest = hashlib.blake2b(np.ascontiguousarray(xy).tobytes(), digest_size=16).digest()
+    key = (digest, cell, radius)
+    with _THINNED_LOCK:
+        hit = _THINNED.get(key)
+    if hit is not None:
+        return hit
+    pts = _voxel(xy, cell)
+    alpha, lin = _local_directions(pts, radius)
+    for a in (pts, alpha, lin):
+        a.setflags(write=False)
+    with _THINNED_LOCK:
+        if len(_THINNED) >= 8:
+            _THINNED.pop(next(iter(_THINNED)))
+        _THINNED[key] = (pts, alpha, lin)
+    return pts, alpha, lin
 
 
 def _rot(phi: float) -> FloatArray:
@@ -350,8 +378,7 @@ def _peak_pair(pos: FloatArray, weight: FloatArray, min_sep: float) -> tuple[flo
 
 
 def _rect_init(xy: FloatArray, config: ShapeConfig) -> FloatArray:
-    pts = _voxel(xy, config.loss_scale_m / 2)
-    alpha, lin = _local_directions(pts, config.segment_radius_m)
+    pts, alpha, lin = _thinned_directions(xy, config.loss_scale_m / 2, config.segment_radius_m)
     w = np.where(lin > _MIN_LINEARITY, lin, 0.0)
     if w.sum() == 0:
         raise EstimationError("no outline: the frame dots form no straight edges")
@@ -378,18 +405,68 @@ def _rect_refine(
             break
         edge = new_edge
         model = _RectModel(xy, edge)
-        res = least_squares(
-            model.residuals,
-            p,
-            jac=model.jacobian,
-            loss="cauchy",
-            f_scale=config.loss_scale_m,
-            x_scale=np.array([0.1, 0.1, 0.1, 0.1, 0.1]),
-        )
-        p = res.x
+        res = _cauchy_lm(model, p, config.loss_scale_m)
+        p = res[0]
     assert res is not None
     r = _rect_residuals(p, xy, edge)
-    return p, r, edge, res.jac
+    return p, r, edge, res[1]
+
+
+def _cauchy_lm(
+    model: _RectModel, p0: FloatArray, scale: float, max_iterations: int = 200
+) -> tuple[FloatArray, FloatArray]:
+    """Minimise ``C(p) = ½ Σ s² ln(1 + r_i²/s²)`` (Cauchy loss of scale s; the cost
+    ``least_squares(loss="cauchy", f_scale=s)`` minimises) by Levenberg–Marquardt on the
+    normal equations: with ``z_i = r_i²/s²`` the gradient is ``Σ r_i J_i/(1 + z_i)`` and
+    ``Σ h_i J_iᵀJ_i``, ``h_i = max((1 − z_i)/(1 + z_i)², ε)`` (the loss's own curvature,
+    floored positive as ``least_squares`` does), stands in for the Hessian (5×5).
+    Stops when no parameter moves 1e-12 (m or rad) in an accepted step.
+
+    Returns ``(p, J_mod)``: ``J_mod`` is ``least_squares``' "modified Jacobian" at p,
+    rows scaled by ``√max(ρ' + 2ρ''·r², ε) = √max((1 − z)/(1 + z)², ε)`` (z = r²/s²),
+    whose ``J_modᵀ J_mod`` the parameter covariance uses as that fit did.
+    """
+    p = p0.copy()
+    s2 = scale * scale
+
+    def cost(r: FloatArray) -> float:
+        return float(0.5 * s2 * np.sum(np.log1p(r * r / s2)))
+
+    r = model.residuals(p)
+    c = cost(r)
+    lam = 1e-3
+    for _ in range(max_iterations):
+        J = model.jacobian(p)
+        z = r * r / s2
+        w = 1.0 / (1.0 + z)
+        g = J.T @ (w * r)
+        # Gauss–Newton with the loss's curvature ρ' + 2ρ''r² (negative beyond r = s):
+        # nearly Newton's step, quadratic near the minimum; damped by the floored one
+        h = (1.0 - z) * w * w
+        H = (J * h[:, None]).T @ J
+        D = np.diag((J * np.maximum(h, np.finfo(float).eps)[:, None]).T @ J)
+        moved = False
+        while lam < 1e12:
+            A = H + lam * np.diag(D)
+            try:
+                np.linalg.cholesky(A)  # positive definite, or damp more
+                step = -np.linalg.solve(A, g)
+            except np.linalg.LinAlgError:
+                lam = max(lam, 1e-6) * 10.0
+                continue
+            r_new = model.residuals(p + step)
+            c_new = cost(r_new)
+            if c_new <= c:
+                p, r, c = p + step, r_new, c_new
+                lam = max(lam / 10.0, 1e-12)
+                moved = True
+                break
+            lam *= 10.0
+        if not moved or float(np.max(np.abs(step))) < 1e-12:
+            break
+    z = r * r / s2
+    scale_rows = np.sqrt(np.maximum((1.0 - z) / (1.0 + z) ** 2, np.finfo(float).eps))
+    return p, model.jacobian(p) * scale_rows[:, None]
 
 
 def _canonical_rect(p: FloatArray) -> FloatArray:
@@ -494,8 +571,7 @@ class _Edge:
 
 
 def _segment_edges(xy: FloatArray, config: ShapeConfig) -> list[_Edge]:
-    pts = _voxel(xy, config.loss_scale_m / 2)
-    alpha, lin = _local_directions(pts, config.segment_radius_m)
+    pts, alpha, lin = _thinned_directions(xy, config.loss_scale_m / 2, config.segment_radius_m)
     tree = cKDTree(pts)
     pairs = tree.query_pairs(config.segment_radius_m * 0.7, output_type="ndarray")
     if len(pairs) == 0:
@@ -797,8 +873,7 @@ def _extract_lines(xy: FloatArray, config: ShapeConfig) -> list[_Edge]:
     absorbs a twisted (drifted) edge that region growing would break apart.
     Each winner's band dots are removed before the next round.
     """
-    pts = _voxel(xy, config.loss_scale_m / 2)
-    alpha, lin = _local_directions(pts, config.segment_radius_m)
+    pts, alpha, lin = _thinned_directions(xy, config.loss_scale_m / 2, config.segment_radius_m)
     band = 3 * config.loss_scale_m
     cell = config.loss_scale_m / 2
     # A doubled (drifted) edge is less linear locally than a clean one: a laxer bar.
@@ -816,8 +891,10 @@ def _extract_lines(xy: FloatArray, config: ShapeConfig) -> list[_Edge]:
         best: tuple[int, int, IntArray] | None = None
         # Band counts of all candidates at once; run lengths only for the top few.
         t_all = np.stack([np.cos(alpha[cand]), np.sin(alpha[cand])], axis=1)
-        off = (pts[idx][None, :, :] - pts[cand][:, None, :]) @ np.array([[0.0, 1.0], [-1.0, 0.0]])
-        on_all = np.abs(np.einsum("cnk,ck->cn", off, t_all)) <= band
+        # Distance across each candidate's line: (p − c) × t = Δx·t_y − Δy·t_x.
+        dx = pts[idx, 0][None, :] - pts[cand, 0][:, None]
+        dy = pts[idx, 1][None, :] - pts[cand, 1][:, None]
+        on_all = np.abs(dx * t_all[:, 1:2] - dy * t_all[:, 0:1]) <= band
         counts = on_all.sum(axis=1)
         for ci in np.argsort(-counts, kind="stable")[:8]:
             if counts[ci] < min_support:
