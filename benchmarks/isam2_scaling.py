@@ -8,10 +8,10 @@ the identical graph, fed one keyframe at a time as ``Estimator._add_keyframe`` d
 
 Configurations, measured in the same run so the ratios mean something on a shared machine:
 
-* ``held chain, QR`` — ``IncrementalSolver()`` as shipped;
+* ``held chain, QR`` — ``IncrementalSolver(qr=True)`` as the ``paper`` preset builds it;
 * ``every update, QR`` — the same with ``max_deferred=0`` (an iSAM2 update per keyframe);
-* ``every update, Cholesky`` — the solver before this change (it may throw
-  "Indeterminant linear system" on ill-conditioned graphs; the table says where).
+* ``every update, Cholesky`` — Cholesky elimination (on an "Indeterminant linear
+  system" it rebuilds itself with QR; ``n_fallbacks`` counts it).
 
     .venv/bin/python -m benchmarks.isam2_scaling [--sizes 1000,3000,10000] [--repeat 1]
 
@@ -111,8 +111,8 @@ def feed(graph: PoseGraph, solver: IncrementalSolver) -> Timing:
 
 
 CONFIGS: dict[str, dict[str, object]] = {
-    "held chain, QR": {},
-    "every update, QR": {"max_deferred": 0},
+    "held chain, QR": {"qr": True},
+    "every update, QR": {"max_deferred": 0, "qr": True},
     "every update, Cholesky": {"max_deferred": 0, "qr": False},
 }
 

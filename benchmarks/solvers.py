@@ -4,7 +4,7 @@
 * ``scipy``: ``scipy.optimize.least_squares(method="trf")`` on the same J residuals
   (eq. 16–18, whitened), Jacobian by finite differences with ``jac_sparsity``;
 * ``lm``: GTSAM Levenberg–Marquardt batch (``wsr_gtsam.core.solvers.solve_lm``);
-* ``isam2``: the estimator's own ``IncrementalSolver`` (iSAM2, QR, held-back leaf
+* ``isam2``: the estimator's own ``IncrementalSolver`` (iSAM2, Cholesky, held-back leaf
   chain) fed keyframe by keyframe exactly as ``Estimator`` feeds it (per-update times);
 * ``isam2_plain``: bare GTSAM iSAM2, one Cholesky ``update`` per keyframe (for scale);
 * ``ceres``: ``pyceres`` with Python cost functions for the same J residuals;
@@ -227,7 +227,7 @@ def run_isam2(graph: PoseGraph, initial: FloatArray) -> SolverRun:
 
     Per keyframe k: the chain edge k−1 → k (``add_between``), every other term ending
     at k (non-chain between edges of public graphs, eq. 18 loops), one ``update()``,
-    and after a loop the read of pose k that the estimator makes. The initial estimate
+    and no pose read after a loop (the estimator makes none). The initial estimate
     enters for x0 (the prior's mean, = initial[0] in every case here) and for vertices
     not reached by a chain edge; the held-back chain inserts its vertices at their
     exact MAP instead (see ``IncrementalSolver``). The final read is ``poses()``, as
@@ -275,8 +275,6 @@ def run_isam2(graph: PoseGraph, initial: FloatArray) -> SolverRun:
         for lp in loops[k]:
             solver.add_loop(lp)
         solver.update()
-        if is_loop[k]:
-            solver.pose(k)  # the estimator re-reads the loop's pose
         times[k] = time.perf_counter() - t0
     t0 = time.perf_counter()
     poses = solver.poses()

@@ -18,7 +18,8 @@ def _ill_conditioned(n: int = 30) -> PoseGraph:
     d = np.array([0.05, 0.0, 0.1])
     for k in range(1, n):
         q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
-        g.between.append(BetweenEdge(k - 1, k, d.copy(), (q * np.array([100.0, 1e-10, 1e-10])) @ q.T))
+        sigma = (q * np.array([100.0, 1e-10, 1e-10])) @ q.T
+        g.between.append(BetweenEdge(k - 1, k, d.copy(), sigma))
         g.initial.append(compose(g.initial[-1], d))
     g.loops.append(LoopEdge(0, n - 1, np.array([0.5, 0.3, 0.1]), np.eye(3) * 9.0))
     return g

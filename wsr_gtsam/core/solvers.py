@@ -82,8 +82,8 @@ class IncrementalSolver:
         (σ ≈ 0.03 mm) in one or two directions while another is ~1.4 mm (cond(Σ) up to
         ~1e4), against a loop term of information 0.1: Cholesky squares that
         conditioning and throws "Indeterminant linear system" on long paper runs; QR
-        works on the square-root factor and does not. Cholesky is about 1.6 times
-        faster where it works. When Cholesky does throw, the solver rebuilds itself
+        works on the square-root factor and does not, at a higher cost per update.
+        When Cholesky does throw, the solver rebuilds itself
         with QR from every factor so far and carries on (``n_fallbacks``)."""
         if max_deferred < 0:
             raise EstimationError(f"IncrementalSolver: max_deferred {max_deferred} < 0")
@@ -324,11 +324,11 @@ def lm_until_still(
     """Iterate ``opt`` until the largest tangent step of any variable is below ``step_tol``
     (m for translations, rad for headings) or ``max_iterations`` are done.
 
-    The stop is on the answer, not on the cost: a relative cost decrease of 1e-14 (what
-    the error tolerances had to be set to for sub-0.01 mm answers) costs iterations that
-    move nothing, and on other graphs a looser cost tolerance stops early. LM converges
-    quadratically near the minimum, so what is left after a step below ``step_tol`` is far
-    below it. An iteration that finds no better point (its step rejected) also ends it.
+    The stop is on the answer, not on the cost: a cost tolerance tight enough for
+    sub-0.01 mm answers on one graph spends iterations that move nothing on another,
+    and a loose one stops early. What is left to move after a step below ``step_tol``
+    is of that order or less (``benchmarks/lm_loops.py`` measures it against a 1e-14
+    cost tolerance). An iteration that finds no better point also ends it.
     """
     prev = gtsam.Values(opt.values())  # a copy: values() refers to the optimizer's state
     for _ in range(max_iterations):
