@@ -64,7 +64,7 @@ def run_plain(case: Case) -> tuple[FloatArray, float]:
     x0 = g.initial_array()
     chain, others = _by_keyframe(case)
     isam = gtsam.ISAM2()
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     for k in range(case.n):
         fg = gtsam.NonlinearFactorGraph()
         if k == 0:
@@ -78,7 +78,7 @@ def run_plain(case: Case) -> tuple[FloatArray, float]:
         v.insert(X(k), gtsam.Pose2(*x0[k]))
         isam.update(fg, v)
     poses = values_to_poses(isam.calculateEstimate(), case.n)
-    return poses, time.perf_counter() - t0
+    return poses, time.process_time() - t0
 
 
 def run_ours(case: Case, *, read_after_loops: bool, **kw: object) -> tuple[FloatArray, float]:
@@ -87,7 +87,7 @@ def run_ours(case: Case, *, read_after_loops: bool, **kw: object) -> tuple[Float
     x0 = g.initial_array()
     chain, others = _by_keyframe(case)
     s = IncrementalSolver(**kw)  # type: ignore[arg-type]
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     s.add_prior(g)
     s.update()
     for k in range(1, case.n):
@@ -107,7 +107,7 @@ def run_ours(case: Case, *, read_after_loops: bool, **kw: object) -> tuple[Float
         if read_after_loops and others[k]:
             s.pose(k)
     poses = s.poses()
-    return poses, time.perf_counter() - t0
+    return poses, time.process_time() - t0
 
 
 VARIANTS: dict[str, Callable[[Case], tuple[FloatArray, float]]] = {
@@ -137,7 +137,8 @@ def run(cases: list[Case], ablate: bool) -> str:
         "# iSAM2: IncrementalSolver against plain gtsam.ISAM2",
         "",
         f"code {code_version()} · {platform.processor() or platform.machine()} · "
-        "one run per variant, variants in turn on the same graph",
+        "one run per variant, variants in turn on the same graph; s = CPU seconds of this "
+        "process (time.process_time), which a shared machine's load does not inflate",
         "",
         "| graph | poses | edges | variant | s | × plain | χ² | RMS vs reference (m) | "
         "max Δ vs plain (m, rad) |",

@@ -213,7 +213,10 @@ def run_cli(
     cmd += ["--out", str(out_dir)]
     t0 = time.perf_counter()
     c0 = resource.getrusage(resource.RUSAGE_CHILDREN)
-    done = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
+    # cwd outside any checkout: ``python -m`` puts the cwd first on sys.path
+    done = subprocess.run(
+        cmd, env=env, cwd=out_dir.parent, capture_output=True, text=True, check=False
+    )
     wall = time.perf_counter() - t0
     c1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (c1.ru_utime - c0.ru_utime) + (c1.ru_stime - c0.ru_stime)
