@@ -138,7 +138,7 @@ def run(cases: list[Case], ablate: bool) -> str:
         "",
         f"code {code_version()} · {platform.processor() or platform.machine()} · "
         "one run per variant, variants in turn on the same graph; s = CPU seconds of this "
-        "process (time.process_time), which a shared machine's load does not inflate",
+        "process (time.process_time), which a shared machine's load inflates less than wall time",
         "",
         "| graph | poses | edges | variant | s | × plain | χ² | RMS vs reference (m) | "
         "max Δ vs plain (m, rad) |",

@@ -319,11 +319,16 @@ def main() -> None:
                                dur, rd, wall, stages)  # fmt: skip
                     runs.append(r)
                     print(cli_table([r]).splitlines()[2], flush=True)
+    import os
+
+    blas = os.environ.get("OPENBLAS_NUM_THREADS", "unset")
     text = (
         "# `wsr optimize` end to end\n\n"
-        f"{platform.processor() or platform.machine()}, simulated paper-window logs "
-        f"(seed {a.seed}, 30 Hz odometry, 10 Hz scans), one run each, interleaved.\n\n"
-        + cli_table(runs)
+        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, load average "
+        f"{os.getloadavg()[0]:.1f} at the end, OPENBLAS_NUM_THREADS={blas}; simulated "
+        f"paper-window logs (seed {a.seed}, 30 Hz odometry, 10 Hz scans), one run each, "
+        "interleaved. Stage columns are the wall seconds `wsr optimize` prints; "
+        "process CPU is the child's user + system time.\n\n" + cli_table(runs)
     )
     Path(a.out).write_text(text)
     print(text)
