@@ -36,6 +36,8 @@ def default_config() -> Config:
             r=(0.0, 0.0, 0.0),
             # along-track ≤ half a keyframe spacing, lateral ≈ 2 cm, heading ≈ 0.1 rad
             S=diag(0.03**2, 0.03**2, 0.1**2),
+            loop_factor="auto",  # exact with built-in factors: S diagonal, r = 0
+            isam2_qr=False,  # Cholesky: the odometry-model Σ is well conditioned
         ),
         # χ²(3) at 99 % instead of V_thr; the minimum held over the frame-following wiggle
         loops=LoopConfig(gate="mahalanobis", confirm_m=0.2, verify_with_frame=True),
