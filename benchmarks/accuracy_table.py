@@ -1,4 +1,4 @@
-"""Issue 5's accuracy table: the ``default`` estimator over ≥ 10 fresh seeds of every window.
+"""The accuracy table: the ``default`` estimator over ≥ 10 fresh seeds of every window.
 
 For each scenario (rectangle sizes, the L-shape, one and three laps, both
 directions, an offset mount, the ``harsh`` preset) and seed: simulate, run the
@@ -266,7 +266,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not a.only:
         a.out.parent.mkdir(parents=True, exist_ok=True)
         a.out.write_text(
-            "# Accuracy of the frame-aware estimator (issue 5)\n\n" + text, encoding="utf-8"
+            "# Accuracy of the frame-aware estimator\n\n" + text, encoding="utf-8"
         )
     return 0
 

@@ -1,4 +1,4 @@
-"""Issue 5's stage ordering, EKF part: the ``default`` EKF stage against raw odometry.
+"""The stage ordering, EKF part: the ``default`` EKF stage against raw odometry.
 
 For each scenario and seed: simulate, run the pipeline's estimator and frame
 tracker (``run_records``), then ``solve_stages`` with the window graph off (the
@@ -333,7 +333,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(text)
     if not a.only and not ekf_set:
         Path(a.out).write_text(
-            "# EKF stage against raw odometry (issue 5)\n\n" + text, encoding="utf-8"
+            "# EKF stage against raw odometry\n\n" + text, encoding="utf-8"
         )
     return 0
 

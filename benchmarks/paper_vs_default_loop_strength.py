@@ -1,4 +1,4 @@
-"""How strongly does the loop term act, `paper` vs `default`? (issue 2)
+"""How strongly does the loop term act, `paper` vs `default`?
 
 For each preset, on a simulated 3-lap run of the paper's 0.90 × 1.80 m window
 (scans dropped: only the core pose graph), prints

@@ -1,4 +1,4 @@
-"""Issue 5's bound on the bundled paper recording: the ``default`` estimator end to end.
+"""The accuracy bound on the bundled paper recording: the ``default`` estimator end to end.
 
 ``recordings/paper_900x1800.mcap``: the paper's 0.9 × 1.8 m window, three laps,
 ``paper`` noise (seed 0). With ``default``: both sides within 3 mm, corners within

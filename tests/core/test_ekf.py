@@ -142,7 +142,7 @@ def test_runner_rejects_nan_and_unsorted() -> None:
 
 
 def test_ekf_smooths_toward_commands_with_paper_values() -> None:
-    """With §6.2 values the filter follows odometry with ~1 s smoothing (issue 2)."""
+    """With §6.2 values the filter follows odometry with ~1 s smoothing."""
     cfg = EkfConfig(P0=diag(1e-3, 1e-3, 1e-3))
     n = 200
     ts = S + np.arange(n, dtype=np.int64) * 50_000_000
@@ -265,8 +265,8 @@ def test_stationary_periods_learn_the_bias_and_hold_the_pose() -> None:
 def test_a_stop_after_motion_settles_before_holding_and_reads_gyro_minus_odometry() -> None:
     """The wheels' velocity loop keeps the body turning slowly after a zero command.
 
-    Counting that as standing still taught the bias the wiggle (issue 5: the
-    EKF stage lost to odometry on 0.9×1.8 m seed 107 with a bias 1 mrad/s off).
+    Counting that as standing still would teach the bias the wiggle, and the EKF
+    stage would then lose to raw odometry.
     """
     bias, wiggle = 0.003, 0.005  # rad/s: gyro bias; the body's slow turn while stopping
     ekf = Ekf(GYRO)
@@ -352,7 +352,7 @@ def test_integrate_rate_is_additive_and_exact_on_lines(
 
 @pytest.mark.parametrize("noise", ["paper", "harsh"])
 def test_default_ekf_beats_odometry_on_a_simulated_drifting_run(noise: str) -> None:
-    """Issue 5: the default EKF stage no farther from truth than raw odometry (here: closer)."""
+    """The default EKF stage no farther from truth than raw odometry (here: closer)."""
     from wsr_gtsam.config import default_config
     from wsr_gtsam.core.estimator import Estimator
     from wsr_gtsam.core.metrics import trajectory_errors
@@ -384,7 +384,7 @@ def test_default_ekf_beats_odometry_on_a_simulated_drifting_run(noise: str) -> N
 
 
 def test_default_ekf_no_worse_than_odometry_on_a_seed_it_lost_before() -> None:
-    """Issue 5's stage ordering on 0.9×1.8 m, 3 laps ccw, seed 107 (paper noise).
+    """The stage ordering (optimised < EKF ≤ measured) on 0.9×1.8 m, 3 laps ccw, seed 107 (paper noise).
 
     Before stops had to settle, the bias learnt the wheels' wiggle at every
     corner and the EKF ended 180 mrad off against odometry's 164 (trajectory

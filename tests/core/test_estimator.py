@@ -49,7 +49,7 @@ def test_default_optimised_beats_ekf_beats_odometry(runs) -> None:
 
 
 def test_paper_loop_term_is_far_weaker_than_the_chain(runs) -> None:
-    """Issue 2: with S = 10·I against the tiny (floored) eq. 19 Σ, the loop term barely acts."""
+    """With S = 10·I against the tiny (floored) eq. 19 Σ, the loop term barely acts."""
     for name in ("paper", "default"):
         est, _ = runs[name]
         g = est.graph

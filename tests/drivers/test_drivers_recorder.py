@@ -189,7 +189,7 @@ def test_wsr_optimize_turns_the_recording_into_the_emulated_window(
         true_sides, abs=0.01
     )
     # The library call behind it, with the paper's method as published (it measures
-    # the sides well; its placement drifts with the heading, DESIGN.md).
+    # the sides well; its placement drifts with the heading, docs/design.md).
     result = optimize_log(lap.path, paper_config())
     shape = result.stages["optimized"].shape
     assert shape is not None and len(shape.corners) == 4

@@ -16,7 +16,7 @@ with its analytic Jacobian (``_cauchy_lm``), the polygon's lines by closed-form 
   neighbouring lines. Then all lines (angle φ, offset ρ: ``n(φ)·p = ρ``) are
   refined together on the dots assigned to them.
 
-Robustness (issue 4 follow-up): the rectangle starts from the two heaviest peaks
+Robustness: the rectangle starts from the two heaviest peaks
 of the dots' density across each axis (room walls 4 m away do not move it); a
 drifted, twisted outline that fails at ``loss_scale_m`` is refitted at doubled
 scales up to ``max_loss_scale_m``, where region growing gives way to consensus

@@ -1,6 +1,6 @@
 """The result folder of ``wsr optimize``: writers and readers (I/O only, no math).
 
-Files (DESIGN.md, issue 4 and 6):
+Files (docs/design.md, "Outputs"):
 
 * ``window.json`` — shape of the optimised stage, the other stages, loops and,
   in simulation, ``truth_error``; validated against ``window.schema.json``

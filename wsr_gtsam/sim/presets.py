@@ -3,7 +3,7 @@
 The robot is a TurtleBot3-Burger-style base (two Dynamixel XM430-W210 with
 4096-tick absolute encoders, wheel radius 0.033 m, separation 0.160 m, OpenCR
 board with an MPU9250 IMU) carrying an RPLIDAR A2M8 in the vertical mount of
-DESIGN.md. Each value below says why it is plausible for that hardware.
+docs/design.md ("Laser mount"). Each value below says why it is plausible for that hardware.
 
 * ``ideal`` — no noise and no systematic error at all: the motion, odometry,
   gyro and ranges are exact (up to float rounding). For checking geometry.

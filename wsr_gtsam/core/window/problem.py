@@ -24,7 +24,7 @@ from wsr_gtsam.core.scan import FaceArrays, FacePoints
 from wsr_gtsam.errors import EstimationError, InputError
 from wsr_gtsam.types import FloatArray, IntArray, SideArray
 
-# laser height above a frame dot when the dots do not carry it: DESIGN.md's 0.17 m
+# laser height above a frame dot when the dots do not carry it: the default 0.17 m
 # mount above the middle of the frame's 0.03 m face
 DEFAULT_DROP_M = 0.155
 
