@@ -265,9 +265,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(text)
     if not a.only:
         a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(
-            "# Accuracy of the frame-aware estimator\n\n" + text, encoding="utf-8"
-        )
+        a.out.write_text("# Accuracy of the frame-aware estimator\n\n" + text, encoding="utf-8")
     return 0
 
 
