@@ -86,7 +86,7 @@ class Mount:
     """
 
     translation: tuple[float, float, float] = (0.0, 0.0, 0.17)
-    # Default: laser x along base_link +y, laser y along base_link +z (docs/design.md, "Laser mount").
+    # Default: laser x along base_link +y, laser y along +z (docs/design.md, "Laser mount").
     rotation: tuple[float, float, float, float] = (0.5, 0.5, 0.5, 0.5)
     parent: str = "base_link"
     child: str = "laser"

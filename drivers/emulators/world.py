@@ -42,7 +42,7 @@ from wsr_gtsam.records import Mount, WindowTruth
 from wsr_gtsam.sim.motion import lap_path
 from wsr_gtsam.sim.presets import NoiseParams, noise_preset
 from wsr_gtsam.sim.robot import RobotGeometry
-from wsr_gtsam.sim.scanner import _ray_boxes, rpy_matrix
+from wsr_gtsam.sim.scanner import ray_boxes, rpy_matrix
 from wsr_gtsam.sim.scene import Scene, SceneKind, points_in_polygon
 from wsr_gtsam.sim.simulate import SimConfig
 from wsr_gtsam.types import FloatArray
@@ -310,7 +310,7 @@ class World:
         rot = self._mount_rot if noise else self.mount.matrix()
         d_base = np.column_stack([np.cos(a), np.sin(a), np.zeros_like(a)]) @ rot.T
         t_mount = np.array(self.mount.translation)
-        t_body = _ray_boxes(np.broadcast_to(t_mount, d_base.shape), d_base, self.robot.body_boxes)
+        t_body = ray_boxes(np.broadcast_to(t_mount, d_base.shape), d_base, self.robot.body_boxes)
         if at_s is None:
             pose = np.array([self.pose_odom()], dtype=float)
         else:

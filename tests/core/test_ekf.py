@@ -384,7 +384,7 @@ def test_default_ekf_beats_odometry_on_a_simulated_drifting_run(noise: str) -> N
 
 
 def test_default_ekf_no_worse_than_odometry_on_a_seed_it_lost_before() -> None:
-    """The stage ordering (optimised < EKF ≤ measured) on 0.9×1.8 m, 3 laps ccw, seed 107 (paper noise).
+    """Stage ordering (optimised < EKF ≤ measured): 0.9×1.8 m, 3 laps ccw, seed 107, paper noise.
 
     Before stops had to settle, the bias learnt the wheels' wiggle at every
     corner and the EKF ended 180 mrad off against odometry's 164 (trajectory

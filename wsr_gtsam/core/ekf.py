@@ -83,9 +83,7 @@ import numpy.typing as npt
 from wsr_gtsam.config.schema import EkfConfig, as_array
 from wsr_gtsam.core.model import jacobian_A, jacobian_B, unicycle_step, wrap
 from wsr_gtsam.errors import InputError
-
-FloatArray = npt.NDArray[np.float64]
-IntArray = npt.NDArray[np.int64]
+from wsr_gtsam.types import FloatArray, IntArray
 
 log = logging.getLogger(__name__)
 
@@ -415,10 +413,6 @@ class Ekf:
     @P.setter
     def P(self, value: FloatArray) -> None:  # noqa: N802 - paper symbol
         self._P = _flat(value)
-
-    @property
-    def initialized(self) -> bool:
-        return self.t_ns is not None
 
     def add_command(self, stamp_ns: int, v: float, omega: float) -> None:
         """Queue a velocity command (m/s, rad/s); it acts from its stamp on."""

@@ -44,12 +44,10 @@ from typing import Literal
 
 import gtsam
 import numpy as np
-import numpy.typing as npt
 
 from wsr_gtsam.config.schema import AdjustConfig
 from wsr_gtsam.core.model import compose_jacobians, relative_pose, rot, world_difference, wrap
-
-FloatArray = npt.NDArray[np.float64]
+from wsr_gtsam.types import FloatArray
 
 
 def X(k: int) -> int:  # noqa: N802 - GTSAM convention

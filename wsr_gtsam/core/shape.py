@@ -59,11 +59,10 @@ from scipy.spatial import cKDTree
 from wsr_gtsam.config.schema import ShapeConfig
 from wsr_gtsam.core.dots import FrameDots, place
 from wsr_gtsam.errors import EstimationError, InputError
+from wsr_gtsam.types import FloatArray, IntArray
 
 log = logging.getLogger(__name__)
 
-FloatArray = npt.NDArray[np.float64]
-IntArray = npt.NDArray[np.int64]
 
 _MIN_DOTS = 20
 _MAX_SEGMENT_RADIUS_M = 0.2  # keeps 0.6 m edges (an L's notch) resolvable
@@ -87,11 +86,6 @@ class WindowShape:
     uncertainty_method: str
     loss_scale_m: float = 0.0  # robust scale the fit settled at (> nominal: twisted outline)
     heading_std_rad: float = float("nan")  # σ of heading_rad (the window graph's marginal)
-
-    @property
-    def edge_lengths_m(self) -> FloatArray:
-        """Length of every edge i = corner i → i+1 (M,)."""
-        return np.linalg.norm(np.roll(self.corners, -1, axis=0) - self.corners, axis=1)
 
 
 # --------------------------------------------------------------------------- helpers
@@ -530,14 +524,6 @@ def _rect_shape(xy: FloatArray, p: FloatArray, config: ShapeConfig) -> tuple[Win
     return shape, _clipped_rms(r, config.loss_scale_m)
 
 
-def fit_rectangle(
-    dots_xy: npt.ArrayLike, config: ShapeConfig, *, order: npt.ArrayLike | None = None
-) -> WindowShape:
-    """Robust rectangle fit (see module docstring)."""
-    xy = _prepare(dots_xy, config, order)
-    return _rect_shape(xy, _rect_init(xy, config), config)[0]
-
-
 # --------------------------------------------------------------------------- polygon
 
 
@@ -943,14 +929,6 @@ def _poly_init(xy: FloatArray, config: ShapeConfig) -> FloatArray:
             return _lines_from_edges(_extract_lines(xy, config), config)
         except EstimationError:
             raise first from None
-
-
-def fit_polygon(
-    dots_xy: npt.ArrayLike, config: ShapeConfig, *, order: npt.ArrayLike | None = None
-) -> WindowShape:
-    """Robust simple-polygon fit (see module docstring)."""
-    xy = _prepare(dots_xy, config, order)
-    return _poly_shape(xy, _poly_init(xy, config), config)[0]
 
 
 # --------------------------------------------------------------------------- public

@@ -44,11 +44,10 @@ from wsr_gtsam.core.estimate import Calibration, Estimate, Loop
 from wsr_gtsam.core.metrics import STAGES, StageError, WindowShapeLike
 from wsr_gtsam.errors import ConfigError, ResultError
 from wsr_gtsam.records import WindowTruth
+from wsr_gtsam.types import FloatArray, IntArray
 
 log = logging.getLogger(__name__)
 
-FloatArray = npt.NDArray[np.float64]
-IntArray = npt.NDArray[np.int64]
 
 SCHEMA_PATH = Path(__file__).with_name("window.schema.json")
 SCHEMA_VERSION = 1

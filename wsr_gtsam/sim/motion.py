@@ -17,13 +17,12 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-import numpy.typing as npt
 
 from wsr_gtsam.core.model import wrap
 from wsr_gtsam.errors import ConfigError
 from wsr_gtsam.sim.scene import offset_polygon, points_in_polygon, validate_polygon
+from wsr_gtsam.types import FloatArray
 
-FloatArray = npt.NDArray[np.float64]
 Direction = Literal["ccw", "cw"]
 
 

@@ -17,12 +17,11 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-import numpy.typing as npt
 
 from wsr_gtsam.errors import ConfigError
 from wsr_gtsam.sim.presets import NoiseParams
+from wsr_gtsam.types import FloatArray
 
-FloatArray = npt.NDArray[np.float64]
 GRAVITY = 9.80665  # m/s²
 
 Box = tuple[tuple[float, float, float], tuple[float, float, float]]

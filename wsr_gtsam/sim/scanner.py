@@ -21,15 +21,13 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import numpy.typing as npt
 
 from wsr_gtsam.errors import ConfigError
 from wsr_gtsam.records import Mount, Scan
 from wsr_gtsam.sim.presets import NoiseParams
 from wsr_gtsam.sim.robot import Box
 from wsr_gtsam.sim.scene import Scene
-
-FloatArray = npt.NDArray[np.float64]
+from wsr_gtsam.types import FloatArray
 
 
 @dataclass(frozen=True)
@@ -69,7 +67,7 @@ def rpy_matrix(roll: float, pitch: float, yaw: float) -> FloatArray:
     return rz @ ry @ rx
 
 
-def _ray_boxes(o: FloatArray, d: FloatArray, boxes: tuple[Box, ...]) -> FloatArray:
+def ray_boxes(o: FloatArray, d: FloatArray, boxes: tuple[Box, ...]) -> FloatArray:
     """Distance along each ray to the first body box (slab test), inf if none."""
     best = np.full(len(o), np.inf)
     for lo_, hi_ in boxes:
@@ -165,7 +163,7 @@ def simulate_scans(
         d_laser = np.column_stack([np.cos(a), np.sin(a), np.zeros_like(a)])
         d_base = d_laser @ r_true.T
         o_base = np.broadcast_to(t_mount, d_base.shape)
-        t_body = _ray_boxes(o_base, d_base, body_boxes)
+        t_body = ray_boxes(o_base, d_base, body_boxes)
         x = np.interp(t, t_traj, pose_odom[:, 0])
         y = np.interp(t, t_traj, pose_odom[:, 1])
         th = np.interp(t, t_traj, theta_u)

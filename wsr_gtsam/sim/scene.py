@@ -24,8 +24,8 @@ import numpy as np
 import numpy.typing as npt
 
 from wsr_gtsam.errors import ConfigError
+from wsr_gtsam.types import FloatArray
 
-FloatArray = npt.NDArray[np.float64]
 SceneKind = Literal["lab", "facade"]
 TopEdge = Literal["square", "bevel", "round"]
 BeadKind = Literal["none", "sealant", "gasket"]

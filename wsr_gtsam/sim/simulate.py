@@ -12,7 +12,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import numpy.typing as npt
 
 from wsr_gtsam.core.model import wrap
 from wsr_gtsam.errors import ConfigError
@@ -22,8 +21,7 @@ from wsr_gtsam.sim.presets import NOISE_PRESETS, NoiseParams, noise_preset
 from wsr_gtsam.sim.robot import GRAVITY, RobotGeometry, drive, imu_samples, wheel_odometry
 from wsr_gtsam.sim.scanner import ScannerParams, simulate_scans
 from wsr_gtsam.sim.scene import AxisBox, FrameProfile, Scene, SceneKind, validate_polygon
-
-FloatArray = npt.NDArray[np.float64]
+from wsr_gtsam.types import FloatArray
 
 PAPER_WINDOW: tuple[tuple[float, float], ...] = ((0.0, 0.0), (0.9, 0.0), (0.9, 1.8), (0.0, 1.8))
 """The paper's 900 × 1800 mm window (inner outline of the frame, window frame, m)."""

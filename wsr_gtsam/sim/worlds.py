@@ -19,7 +19,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 
 from wsr_gtsam.errors import ConfigError
 from wsr_gtsam.records import Mount
@@ -27,9 +26,9 @@ from wsr_gtsam.sim.presets import PAPER
 from wsr_gtsam.sim.robot import RobotGeometry
 from wsr_gtsam.sim.scene import AxisBox, FrameProfile
 from wsr_gtsam.sim.simulate import SimConfig
+from wsr_gtsam.types import FloatArray
 
 WORLD_FORMAT = "wsr.world/1"
-FloatArray = npt.NDArray[np.float64]
 _WORLD_STREAM = 0x574F524C  # a fixed tag so the world draw is independent of the noise streams
 
 
