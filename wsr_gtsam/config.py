@@ -157,6 +157,22 @@ class ScanConfig:
     # top (by sparse_top_margin_m), trimmed symmetrically about their median.
     sparse_face_points: int = 8
     sparse_top_margin_m: float = 0.004
+    # --- each dot's σ from its ray (core/scan.py, docs/design.md "Frame dots")
+    # Range noise of the scanner along the ray: σ_r = hypot(range_sigma_m,
+    # range_sigma_per_m·r), projected on the lateral direction. The A2M8's datasheet
+    # gives ≤ 1 % of the range; the graph's tuned 5 mm + 0.5 % is kept as the default.
+    range_sigma_m: float = 0.005
+    range_sigma_per_m: float = 0.005
+    # A far face's point this close below the frame's top may lie on a bevelled or
+    # rounded top edge, outward of the face by up to (top_edge_m − depth): shop
+    # profiles have 1–3 mm radii, chamfers up to ~1 cm.
+    top_edge_m: float = 0.01
+    # A far face's point this low may lie on a gasket or sealant bead in the glass
+    # corner, inward of the face by up to this much (glazing beads: 5–10 mm).
+    bead_height_m: float = 0.008
+    # The widest frame top (façade profiles: 20–60 mm): a far ray landing on the
+    # top lies outward of the face by up to this much, so it is never taken as face.
+    top_width_max_m: float = 0.06
 
 
 @dataclass(frozen=True)

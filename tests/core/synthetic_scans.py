@@ -237,3 +237,95 @@ def synthetic_log(
     t_pose = np.union1d(np.arange(0.0, duration, 1.0 / pose_rate_hz), traj.t)
     pose_ns = t0_ns + np.round(t_pose * 1e9).astype(np.int64)
     return SyntheticLog(scans, pose_ns, traj.at((pose_ns - t0_ns) * 1e-9), corners, mount)
+
+
+# --------------------------------------------------------------------------- frame profiles
+# One vertical scan across two parallel frame edges, cast exactly in its 2D plane
+# (base_link y lateral, z up): what the far-face extraction sees at one standoff.
+
+
+@dataclass(frozen=True)
+class FrameProfile:
+    """Cross-section of a frame edge: a polyline of (u, z), m.
+
+    ``u`` runs outward from the true inner face (u = 0) and ``z`` up from the
+    glass (z = 0). The glass itself is transparent: a ray that meets z = 0
+    inside the window gives no return.
+    """
+
+    name: str
+    points: tuple[tuple[float, float], ...]
+
+
+def box_profile(height: float = 0.02, width: float = 0.04) -> FrameProfile:
+    """A plain rectangular frame: vertical face, flat top."""
+    return FrameProfile("box", ((0.0, 0.0), (0.0, height), (width, height), (width, -0.05)))
+
+
+def bevel_profile(height: float = 0.025, bevel: float = 0.008, width: float = 0.04) -> FrameProfile:
+    """A face whose top edge is chamfered at 45° by ``bevel``."""
+    pts = ((0.0, 0.0), (0.0, height - bevel), (bevel, height), (width, height), (width, -0.05))
+    return FrameProfile("bevel", pts)
+
+
+def bead_profile(height: float = 0.02, radius: float = 0.004, width: float = 0.04) -> FrameProfile:
+    """A round gasket of ``radius`` on the glass at the face's foot, touching the face."""
+    arc_in = [
+        (-radius + radius * np.cos(t), radius + radius * np.sin(t))
+        for t in np.linspace(1.5 * np.pi, 0.5 * np.pi, 13)
+    ]  # from the glass over the bead's inner side to its top
+    arc_up = [
+        (-radius + radius * np.cos(t), radius + radius * np.sin(t))
+        for t in np.linspace(0.5 * np.pi, 0.0, 7)[1:]
+    ]  # from its top down to where it touches the face
+    pts = (*arc_in, *arc_up, (0.0, height), (width, height), (width, -0.05))
+    return FrameProfile("bead", tuple((float(u), float(z)) for u, z in pts))
+
+
+def profile_scan(
+    profile: FrameProfile,
+    far_m: float,
+    *,
+    near_m: float = 0.25,
+    step_deg: float = 0.45,
+    height_m: float = 0.17,
+    phase_rad: float = 0.0,
+) -> Scan:
+    """A noise-free scan (default vertical mount at ``height_m``) between two frame edges.
+
+    The frame's inner face is ``far_m`` to the left (base_link +y) and ``near_m``
+    to the right; ranges are exact, then stored as float32 like a driver's. Rays
+    through the glass (z < 0) give no return.
+    """
+    n = round(360.0 / step_deg)
+    inc = 2 * np.pi / n
+    a = -np.pi + phase_rad + inc * np.arange(n)
+    # default mount: laser x along base_link +y, laser y along +z
+    dy, dz = np.cos(a), np.sin(a)
+    best = np.full(n, np.inf)
+    pts = np.asarray(profile.points, dtype=float)
+    for side, face in ((1.0, far_m), (-1.0, near_m)):
+        p0 = np.stack([side * (face + pts[:-1, 0]), pts[:-1, 1]], axis=1)  # (S, 2)
+        p1 = np.stack([side * (face + pts[1:, 0]), pts[1:, 1]], axis=1)
+        e = p1 - p0
+        # origin (0, h) + t (dy, dz) = p0 + s e
+        den = dy[:, None] * e[None, :, 1] - dz[:, None] * e[None, :, 0]
+        wy = p0[None, :, 0] - 0.0
+        wz = p0[None, :, 1] - height_m
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (wy * e[None, :, 1] - wz * e[None, :, 0]) / den
+            s = (wy * dz[:, None] - wz * dy[:, None]) / den
+        ok = (np.abs(den) > 1e-15) & (t > 1e-9) & (s >= 0.0) & (s <= 1.0)
+        best = np.minimum(best, np.where(ok, t, np.inf).min(axis=1))
+    # a ray that reaches the glass first passes it: nothing behind it within range
+    best = np.where(height_m + best * dz < -1e-12, np.inf, best)
+    return Scan(
+        stamp_ns=0,
+        angle_min=float(a[0]),
+        angle_increment=float(inc),
+        time_increment=0.0,
+        scan_time=0.1,
+        range_min=0.15,
+        range_max=12.0,
+        ranges=best.astype(np.float32),
+    )

@@ -12,6 +12,7 @@ from wsr_gtsam.config import ScanConfig
 from wsr_gtsam.core.scan import (
     LEFT,
     RIGHT,
+    FrameTop,
     extract_faces,
     frame_face_points,
     frame_face_points_reference,
@@ -84,7 +85,7 @@ def test_points_are_a_rigid_transform_of_the_laser_points(tx, ty, tz, q, r, a) -
     assert np.linalg.det(R) == pytest.approx(1.0)
 
 
-def _points_from(xyz: np.ndarray):  # type: ignore[no-untyped-def]
+def _points_from(xyz: np.ndarray, origin: tuple[float, float, float] | None = None):  # type: ignore[no-untyped-def]
     from wsr_gtsam.core.scan import ScanPoints
 
     n = len(xyz)
@@ -94,6 +95,7 @@ def _points_from(xyz: np.ndarray):  # type: ignore[no-untyped-def]
         ray_index=np.arange(n, dtype=np.int64),
         scan_stamp_ns=0,
         n_rays=n,
+        origin_m=None if origin is None else np.asarray(origin, float),
     )
 
 
@@ -152,11 +154,15 @@ def test_a_frame_top_without_its_face_gives_no_face() -> None:
             assert set(fp.side.tolist()) == {RIGHT}
             assert np.isnan(fp.face_y_m[LEFT])
             _assert_same_faces(fp, frame_face_points_reference(points, cfg))
-    # a lone far ray is still taken as that face (it may be all a far face gives)
-    lone = frame_face_points(
-        _points_from(np.array([[0, 1.6, 0.018]])), ScanConfig(min_cluster_points=1)
-    )
-    assert lone.face_y_m[LEFT] == pytest.approx(1.6)
+    # a lone far ray is taken as that face when it lies below the frame's top as
+    # learned from a dense face (it may be all a far face gives); without the top
+    # it may be the top itself, up to a frame width outward: not taken
+    one = _points_from(np.array([[0, 1.6, 0.018]]))
+    cfg = ScanConfig(min_cluster_points=1)
+    for top, want in ((0.03, 1.6), (float("nan"), float("nan")), (0.02, float("nan"))):
+        lone = frame_face_points(one, cfg, top)
+        _assert_same_faces(lone, frame_face_points_reference(one, cfg, top))
+        assert lone.face_y_m[LEFT] == pytest.approx(want, nan_ok=True)
 
 
 def test_synthetic_scans_give_face_points_on_the_true_face() -> None:
@@ -250,14 +256,17 @@ _height = st.one_of(st.floats(-0.02, 0.08), st.sampled_from([0.003, 0.06, 0.03])
     pts=st.lists(st.tuples(_coord, _height), min_size=0, max_size=40),
     snap=st.booleans(),
     min_points=st.integers(1, 3),
+    origin=st.sampled_from([None, (0.0, 0.0, 0.17), (0.01, -0.02, 0.1)]),
+    top=st.one_of(st.just(float("nan")), st.floats(0.0, 0.07)),
 )
-def test_frame_face_points_equals_reference(pts, snap, min_points) -> None:  # type: ignore[no-untyped-def]
-    # snapped lateral values make ties, exact medians and equal-height points likely
+def test_frame_face_points_equals_reference(pts, snap, min_points, origin, top) -> None:  # type: ignore[no-untyped-def]
+    # snapped lateral values make ties, exact medians and equal-height points likely;
+    # with the laser's origin the neighbour-ray rules run on whatever rays are adjacent
     xyz = [[0.0, round(y, 2) if snap else y, z] for y, z in pts]
-    points = _points_from(np.array(xyz, dtype=float).reshape(-1, 3))
-    cfg = ScanConfig(min_cluster_points=min_points)
-    ref = frame_face_points_reference(points, cfg)
-    fast = frame_face_points(points, cfg)
+    points = _points_from(np.array(xyz, dtype=float).reshape(-1, 3), origin)
+    cfg = ScanConfig(min_cluster_points=min_points, sparse_face_points=8 if snap else 4)
+    ref = frame_face_points_reference(points, cfg, top)
+    fast = frame_face_points(points, cfg, top)
     _assert_same_faces(fast, ref)
 
 
@@ -268,6 +277,9 @@ def _assert_same_faces(fast, ref) -> None:  # type: ignore[no-untyped-def]
     np.testing.assert_array_equal(fast.ray_index, ref.ray_index)
     assert fast.side.dtype == ref.side.dtype and fast.ray_index.dtype == ref.ray_index.dtype
     assert fast.n_band == ref.n_band
+    np.testing.assert_array_equal(fast.sigma_m, ref.sigma_m)
+    np.testing.assert_array_equal(fast.bias_m, ref.bias_m)
+    assert fast.top_z_m == ref.top_z_m or (np.isnan(fast.top_z_m) and np.isnan(ref.top_z_m))
     for side in (LEFT, RIGHT):
         a, b = fast.face_y_m[side], ref.face_y_m[side]
         assert a == b or (np.isnan(a) and np.isnan(b))
@@ -285,11 +297,13 @@ def test_fast_extraction_equals_reference_on_a_bundled_recording() -> None:
     assert mount is not None and len(scans) > 200
     cfg = ScanConfig()
     n_faces = 0
+    top = FrameTop()
     for scan in scans:
         ref_pts = scan_points_base_reference(scan, mount)
         pts = scan_points_base(scan, mount)
         np.testing.assert_allclose(pts.xyz, ref_pts.xyz, rtol=0, atol=1e-12)
-        fast = frame_face_points(pts, cfg)
-        _assert_same_faces(fast, frame_face_points_reference(ref_pts, cfg))
+        fast = frame_face_points(pts, cfg, top.value)
+        _assert_same_faces(fast, frame_face_points_reference(ref_pts, cfg, top.value))
+        top.update(fast)
         n_faces += len(fast)
     assert n_faces > 3 * len(scans)  # the recording's scans do see the frame

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from wsr_gtsam.core.scan import FacePoints
+from wsr_gtsam.core.scan import FacePoints, face_bias, face_sigma
 from wsr_gtsam.errors import EstimationError, InputError
 
 FloatArray = npt.NDArray[np.float64]
@@ -39,6 +39,10 @@ class FrameDots:
     stamps_ns: IntArray  # (P,) instant of the ray
     ray_index: IntArray  # (P,) index of the ray in its scan
     lateral_m: FloatArray  # (P,) |y| of the face in base_link: range across the scan plane
+    # (P,) lateral σ from the dot's own ray (m; NaN: not known) and its signed
+    # profile-bias bound (m, + outward; ``core.scan.FacePoints``); None: not carried
+    sigma_m: FloatArray | None = None
+    bias_m: FloatArray | None = None
 
     def __len__(self) -> int:
         return len(self.keyframe)
@@ -52,6 +56,8 @@ class FrameDots:
             stamps_ns=self.stamps_ns[mask],
             ray_index=self.ray_index[mask],
             lateral_m=self.lateral_m[mask],
+            sigma_m=None if self.sigma_m is None else self.sigma_m[mask],
+            bias_m=None if self.bias_m is None else self.bias_m[mask],
         )
 
 
@@ -145,13 +151,17 @@ def anchor_dots(
     stamps = np.concatenate([f.stamps_ns for f in faces])
     rays = np.concatenate([f.ray_index for f in faces])
     lateral = np.abs(np.concatenate([f.y for f in faces]))
+    sigma = np.concatenate([face_sigma(f) for f in faces])
+    bias = np.concatenate([face_bias(f) for f in faces])
     inside = (stamps >= st[0]) & (stamps <= st[-1])
     if not np.any(inside):
         raise EstimationError(
             f"no frame dots: all {len(stamps)} face points lie outside the poses' time span "
             f"[{st[0]}, {st[-1]}] ns"
         )
-    xy_b, side, stamps, rays, lateral = (a[inside] for a in (xy_b, side, stamps, rays, lateral))
+    xy_b, side, stamps, rays, lateral, sigma, bias = (
+        a[inside] for a in (xy_b, side, stamps, rays, lateral, sigma, bias)
+    )
     world = compose_points(interpolate_poses(st, ps, stamps), xy_b)
     k = np.searchsorted(kst, stamps, side="right") - 1
     k = np.clip(k, 0, len(kst) - 1)  # rays before the first keyframe hang on keyframe 0
@@ -163,6 +173,8 @@ def anchor_dots(
         stamps_ns=stamps,
         ray_index=rays.astype(np.int64),
         lateral_m=lateral,
+        sigma_m=sigma,
+        bias_m=bias,
     )
 
 
@@ -198,3 +210,45 @@ def near_side_mask(frame_dots: FrameDots) -> npt.NDArray[np.bool_]:
             mean_lat[side] = np.where(cnt > 0, tot / np.maximum(cnt, 1), np.inf)
     near = np.where(mean_lat[1] <= mean_lat[-1], 1, -1)
     return np.asarray(frame_dots.side == near[frame_dots.keyframe], dtype=bool)
+
+
+def graph_dot_sigma(
+    range_m: FloatArray,
+    sigma_m: FloatArray | None,
+    bias_m: FloatArray | None,
+    edge_of: IntArray | None,
+    floor_m: float,
+    per_m: float,
+) -> FloatArray:
+    """σ (m) of each dot's residual to its edge in the window graph.
+
+    The dot's own σ (``sigma_m``: range noise along its ray, from the
+    extraction; where not known, ``hypot(floor_m, per_m·range_m)``) is
+    independent noise. A profile bias (``bias_m``: a far point on a bevelled top
+    edge or a bead) is not: it moves every such dot of an edge the same way,
+    whatever the number of dots. The ``n`` dots of one edge (``edge_of``) whose
+    bias bounds have one sign therefore share it as one correlated term: each
+    carries ``σ² + n·bias²``, so together they pin that edge no better than
+    one dot with σ = bias, however many there are (the exact information of
+    ``n`` equal dots with a common error of σ_b is 1/(σ_b² + σ²/n)). Without
+    ``edge_of`` (no association yet) the bias enters once per dot.
+    """
+    base = np.asarray(np.hypot(floor_m, per_m * np.asarray(range_m, dtype=float)), dtype=float)
+    if sigma_m is not None:
+        own = np.asarray(sigma_m, dtype=float)
+        base = np.where(np.isfinite(own), own, base)
+    if bias_m is None:
+        return base
+    b = np.asarray(bias_m, dtype=float)
+    biased = b != 0.0
+    if not np.any(biased):
+        return base
+    n = np.ones(len(b))
+    if edge_of is not None:
+        e = np.asarray(edge_of, dtype=np.int64)
+        grp = np.flatnonzero(biased & (e >= 0))
+        if len(grp):
+            key = 2 * e[grp] + (b[grp] > 0)
+            _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
+            n[grp] = counts[inv]
+    return np.asarray(np.sqrt(base**2 + n * b**2), dtype=float)

@@ -28,6 +28,9 @@ from wsr_gtsam.core.scan import (
     ExtractionStats,
     FaceArrays,
     FacePoints,
+    FrameTop,
+    face_bias,
+    face_sigma,
     frame_face_points,
     scan_points_base,
 )
@@ -59,6 +62,9 @@ class FrameTracker:
         self._face_t = Rows((), np.int64)
         self._face_xyz = Rows((3,))
         self._face_side = Rows((), np.int8)
+        self._face_sigma = Rows(())
+        self._face_bias = Rows(())
+        self.top = FrameTop()  # the frame's top height, for the far faces
         self.n_scans = 0
         self.invalid: dict[str, int] = dict.fromkeys(INVALID_REASONS, 0)
         self._version = 0
@@ -69,17 +75,23 @@ class FrameTracker:
         points = scan_points_base(scan, self.mount)
         for reason, count in points.invalid.items():
             self.invalid[reason] = self.invalid.get(reason, 0) + count
-        faces = frame_face_points(points, self.config)
+        faces = frame_face_points(points, self.config, self.top.value)
+        self.top.update(faces)
         if len(faces):
             self.faces.append(faces)
             self._face_t.extend(faces.stamps_ns)
             self._face_xyz.extend(faces.xyz)
             self._face_side.extend(faces.side)
+            self._face_sigma.extend(face_sigma(faces))
+            self._face_bias.extend(face_bias(faces))
             self._version += 1
 
     def face_arrays(self) -> FaceArrays:
         """All face points so far, concatenated (read-only views, no copy)."""
-        return FaceArrays(self._face_t.view(), self._face_xyz.view(), self._face_side.view())
+        return FaceArrays(
+            self._face_t.view(), self._face_xyz.view(), self._face_side.view(),
+            self._face_sigma.view(), self._face_bias.view(),
+        )  # fmt: skip
 
     @property
     def version(self) -> int:

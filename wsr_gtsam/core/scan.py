@@ -10,11 +10,23 @@ vertical, so the face shows up in the cluster as a vertical line (one ``|y|``,
 many ``z``) — unlike the frame's top (one ``z``, many ``|y|``) that follows it in
 the same cluster. Only the face points are kept: they are what the window's inner
 outline is made of.
+
+A far face gets a handful of rays. Its few in-band points are taken as face
+only where the ray geometry says they are: below the frame's top (its height
+learned from the near side's dense cluster), and not behind a top that the
+neighbouring steeper ray hit nearer (a mixed pixel at the frame's outer edge,
+or something beyond the frame). When the rays see only the top, the face was
+missed between two rays; the steeper neighbour's return just below the band,
+within a frame width inward, is then the face. Every kept point carries a σ
+from its own ray (range noise projected on the lateral direction) and a
+profile bias bound: how far from the face a far point can lie on a bevelled top
+edge or a bead in the glass corner (docs/design.md, Frame dots).
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -34,6 +46,9 @@ INVALID_REASONS: tuple[str, ...] = ("nan", "inf", "nonpositive", "below_min", "a
 
 LEFT, RIGHT = 1, -1
 _MIN_FACE_TOL_M = 2e-4  # floor of the adaptive face tolerance (float32 ranges, ray timing)
+# A return farther than this below the glass plane went through the glass: its
+# range is lengthened and bent by the pane, so it is not the face above it.
+_GLASS_TOL_M = 0.002
 
 
 @dataclass(frozen=True)
@@ -46,6 +61,10 @@ class ScanPoints:
     scan_stamp_ns: int
     n_rays: int
     invalid: dict[str, int] = field(default_factory=dict)  # reason → count
+    # the laser's position in base_link (m) and its angular ray step (rad); None/NaN:
+    # unknown (no ray geometry)
+    origin_m: FloatArray | None = None
+    angle_step_rad: float = float("nan")
 
     @property
     def n_valid(self) -> int:
@@ -58,6 +77,11 @@ class FacePoints:
 
     ``side`` is +1 for the left (base_link +y) and −1 for the right. ``face_y_m``
     gives, per side, the lateral distance ``|y|`` of the face (NaN if not seen).
+    ``sigma_m`` is each point's lateral σ from its own ray (range noise), and
+    ``bias_m`` the bound of its profile bias: a far point up to ``bias_m``
+    outward (> 0, a bevelled top edge) or ``|bias_m|`` inward (< 0, a bead in
+    the glass corner) of the face; 0 where the dense face resolves the profile.
+    ``top_z_m`` is the frame's top height this scan's dense face showed (NaN if none).
     """
 
     xyz: FloatArray  # (K, 3) base_link
@@ -67,6 +91,9 @@ class FacePoints:
     scan_stamp_ns: int
     n_band: int  # valid points inside the frame band (both sides)
     face_y_m: dict[int, float] = field(default_factory=dict)
+    sigma_m: FloatArray | None = None  # (K,) m; None: not known (graph's default)
+    bias_m: FloatArray | None = None  # (K,) m, signed
+    top_z_m: float = float("nan")
 
     @property
     def y(self) -> FloatArray:
@@ -92,6 +119,8 @@ class FaceArrays:
     stamps_ns: IntArray  # (K,) ray instants
     xyz: FloatArray  # (K, 3)
     side: npt.NDArray[np.int8]  # (K,) +1 left, −1 right
+    sigma_m: FloatArray | None = None  # (K,) lateral σ of each point (NaN: not known)
+    bias_m: FloatArray | None = None  # (K,) signed profile-bias bound (FacePoints.bias_m)
 
     def __len__(self) -> int:
         return len(self.stamps_ns)
@@ -100,12 +129,27 @@ class FaceArrays:
     def of(cls, faces: Iterable[FacePoints]) -> FaceArrays:
         faces = [f for f in faces if len(f)]
         if not faces:
-            return cls(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0, np.int8))
+            return cls(
+                np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0, np.int8),
+                np.zeros(0), np.zeros(0),
+            )  # fmt: skip
         return cls(
             np.concatenate([f.stamps_ns for f in faces]).astype(np.int64),
             np.concatenate([f.xyz for f in faces]),
             np.concatenate([f.side for f in faces]).astype(np.int8),
+            np.concatenate([face_sigma(f) for f in faces]),
+            np.concatenate([face_bias(f) for f in faces]),
         )
+
+
+def face_sigma(face: FacePoints) -> FloatArray:
+    """``face.sigma_m``, NaN for each point when the face carries none."""
+    return np.full(len(face), np.nan) if face.sigma_m is None else face.sigma_m
+
+
+def face_bias(face: FacePoints) -> FloatArray:
+    """``face.bias_m``, zeros when the face carries none."""
+    return np.zeros(len(face)) if face.bias_m is None else face.bias_m
 
 
 def _stamp_name(scan: Scan) -> str:
@@ -155,6 +199,8 @@ def scan_points_base_reference(scan: Scan, mount: Mount) -> ScanPoints:
         scan_stamp_ns=int(scan.stamp_ns),
         n_rays=n,
         invalid=invalid,
+        origin_m=np.asarray(mount.translation, dtype=np.float64),
+        angle_step_rad=abs(float(scan.angle_increment)),
     )
 
 
@@ -177,43 +223,179 @@ def _nearest_cluster(
     return np.empty(0, dtype=np.int64)
 
 
-def _sparse_face(lateral: FloatArray, z: FloatArray, margin: float) -> tuple[IntArray, float]:
+def _sparse_top(z: FloatArray, margin: float, z_top: float) -> float:
+    """Height (m) of the frame's top for a sparse cluster; NaN when it cannot be told.
+
+    ``z_top`` is the top learned from a dense face (this scan's or earlier ones).
+    Without it the top is the cluster's highest part: the median of its points
+    within ``margin`` of the highest one. A lone point without a learned top may
+    be a face point or a top point (a far ray that cleared the edge and landed
+    up to a frame width outward): it cannot be told, so NaN.
+    """
+    if math.isfinite(z_top):
+        return z_top
+    if len(z) < 2:
+        return float("nan")
+    high = z >= float(np.max(z)) - margin
+    return float(np.median(z[high]))
+
+
+def _sparse_face(
+    lateral: FloatArray, z: FloatArray, margin: float, top: float, behind_top: npt.NDArray[np.bool_]
+) -> tuple[IntArray, float]:
     """Face of a cluster of a few points (a far face): selected by height, not by ``|y|``.
 
     A far face gets a handful of rays with range noise of a centimetre; choosing
-    among them by ``|y|`` keeps a lopsided subset (the far-face bias). The top of
-    the frame is the cluster's highest part: its points within ``margin`` (m) of
-    the highest one. The face is every point more than ``margin`` below the top's
-    median height, trimmed at 3 robust σ about its median: a selection symmetric
-    in the range noise. (A cluster without a top loses its highest point; keeping
-    high points "when no top is seen" biased far faces outward by ~1 mm, as the
-    top's inward-scattered rays then passed as face.)
+    among them by ``|y|`` keeps a lopsided subset (the far-face bias). The face is
+    every point more than ``margin`` below the frame's ``top`` (``_sparse_top``)
+    that is not ``behind_top`` (its steeper neighbour ray hit the top nearer: a
+    mixed pixel or a return from beyond the frame), trimmed at 3 robust σ about
+    its median: a selection symmetric in the range noise.
 
     The frame's top seen without its face (the body hides the near face on the
     straights of the drivers' lap test: 0.15 m from the frame, 1.8° rays) is a
     flat run of points: no face. Measured below the *highest* point, one of its
     points 4–8 mm under a top scattered ±4 mm passed as face, and so did the
-    lowest one when none did: dots 1–5 cm outward of the edge that made that
-    window 1–1.5 cm too long. Below the top's median, and with no fallback but a
-    lone point (it may be all a far face gives), the lap's sides come within
-    2.5 mm; on the simulator's windows the corners move by < 0.1 mm.
+    lowest one when none did: dots 1–5 cm outward of the edge.
     """
-    high = z >= float(np.max(z)) - margin
-    low = z < float(np.median(z[high])) - margin
+    if not math.isfinite(top):
+        return np.empty(0, dtype=np.int64), float("nan")
+    low = (z < top - margin) & ~behind_top
     cand = np.flatnonzero(low)
     if len(cand) == 0:
-        if len(z) > 1:  # a flat run: the frame's top, its face unseen
-            return cand, float("nan")
-        cand = np.zeros(1, dtype=np.int64)
-        low = np.ones(1, dtype=bool)
+        return cand, float("nan")
     y0 = float(np.median(lateral[cand]))
     t = max(3.0 * 1.4826 * float(np.median(np.abs(lateral[cand] - y0))), _MIN_FACE_TOL_M)
     idx = np.flatnonzero(low & (np.abs(lateral - y0) <= t))
     return idx, float(np.median(lateral[idx]))
 
 
-def _face_of_cluster(lateral: FloatArray, z: FloatArray, tol: float) -> tuple[IntArray, float]:
-    """Indices of the vertical-face points of one cluster, and the face's ``|y|``.
+def _steeper_neighbour(
+    xyz: FloatArray, ray_index: IntArray, origin: FloatArray, row: int, side: int
+) -> int:
+    """Row of the adjacent ray (index ±1) that dips steeper from the laser on ``side``; −1: none.
+
+    Steeper: larger ``(z_laser − z)/lateral`` from the laser, so on a far face it
+    hits lower, or nearer. Both paths call this one function (equal by construction).
+    """
+    oy, oz = float(origin[1]), float(origin[2])
+
+    def dip(k: int) -> float:
+        lat = side * (float(xyz[k, 1]) - oy)
+        return (oz - float(xyz[k, 2])) / lat if lat > 0.0 else -math.inf
+
+    best, best_dip = -1, dip(row)
+    r0 = int(ray_index[row])
+    for k in (row - 1, row + 1):
+        if 0 <= k < len(ray_index) and abs(int(ray_index[k]) - r0) == 1:
+            d = dip(k)
+            if d > best_dip:
+                best, best_dip = k, d
+    return best
+
+
+def _profile_bias(z: float, top: float, config: ScanConfig) -> float:
+    """Signed bound (m) of how far from the face a far point at height ``z`` may lie.
+
+    Within ``top_edge_m`` below the ``top`` it may be on a bevelled or rounded
+    top edge, outward by up to ``top_edge_m`` − depth (a 45° chamfer of that size
+    bounds a rounded edge too); below ``bead_height_m`` it may be on a bead in
+    the glass corner, inward by up to the bead's height. Where both apply, the
+    larger; 0 in between.
+    """
+    out = config.top_edge_m - (top - z) if math.isfinite(top) else 0.0
+    out = max(out, 0.0)
+    inward = config.bead_height_m if z < config.bead_height_m else 0.0
+    if inward > out:
+        return -inward
+    return out
+
+
+def _below_band_face(
+    points: ScanPoints, row_top: int, side: int, lateral_top: float, config: ScanConfig
+) -> int:
+    """The face a far scan missed between two rays, from the top's steeper neighbour; −1 if none.
+
+    A far ray that cleared the top edge landed on the top (``row_top``, lateral
+    ``lateral_top``); the next steeper ray passes the face lower. A return of it
+    just below the band (above the glass plane), within a frame width inward of
+    the top point, is on the face (or on a bead at its foot).
+    """
+    if points.origin_m is None:
+        return -1
+    xyz = points.xyz
+    nb = _steeper_neighbour(xyz, points.ray_index, points.origin_m, row_top, side)
+    if nb < 0:
+        return -1
+    z = float(xyz[nb, 2])
+    lat = side * float(xyz[nb, 1])
+    lo = config.frame_band_m[0]
+    if not (-_GLASS_TOL_M <= z < lo) or lat <= 0.0:
+        return -1
+    if not (lateral_top - config.top_width_max_m <= lat <= lateral_top + config.cluster_gap_m):
+        return -1
+    return nb
+
+
+def _lone_ray_ok(points: ScanPoints, row: int, side: int, config: ScanConfig) -> bool:
+    """Is a lone band point a far frame's, by its steeper neighbour ray? (else: noise).
+
+    A far frame may give the band a single ray. Its steeper neighbour then meets
+    the same frame lower: at the same lateral distance (the face below the band)
+    or, when the lone ray is on the top, up to a frame width inward (the face
+    under the top's edge) — within 3 σ of the two rays' range noise; or it gives
+    no return because it reaches the glass before the face (one angular step
+    steeper, from the lone point's own dip).
+    """
+    if points.origin_m is None:
+        return False
+    xyz = points.xyz
+    nb = _steeper_neighbour(xyz, points.ray_index, points.origin_m, row, side)
+    if nb < 0:
+        # no return of it: consistent only if it reaches the glass before this face
+        step = points.angle_step_rad
+        oy, oz = float(points.origin_m[1]), float(points.origin_m[2])
+        lat_l = side * (float(xyz[row, 1]) - oy)
+        if not (math.isfinite(step) and 0.0 < step < 0.5 and lat_l > 0.0):
+            return False
+        dip = math.atan2(oz - float(xyz[row, 2]), lat_l)
+        return dip + step < 0.5 * math.pi and oz - lat_l * math.tan(dip + step) < -_GLASS_TOL_M
+    lat, lat_nb = side * float(xyz[row, 1]), side * float(xyz[nb, 1])
+    if lat_nb <= 0.0 or not (-_GLASS_TOL_M <= float(xyz[nb, 2]) < float(xyz[row, 2])):
+        return False
+    sig = _dot_sigma(xyz[[row, nb]], points.origin_m, config)
+    tol = 3.0 * float(np.hypot(sig[0], sig[1]))
+    return lat - config.top_width_max_m - tol <= lat_nb <= lat + tol
+
+
+def _behind_top(
+    points: ScanPoints, rows: IntArray | list[int], side: int, top: float, margin: float
+) -> list[bool]:
+    """Per row: does its steeper neighbour ray hit the frame's top at a nearer lateral distance?
+
+    A point on the inner face cannot: the steeper ray passes the window's inside
+    (nothing at frame height) and meets the face lower. A point whose steeper
+    neighbour lit the top nearer lies beyond the inner face — a mixed pixel at
+    the top's outer edge, or a surface past the frame.
+    """
+    if points.origin_m is None or not math.isfinite(top):
+        return [False] * len(rows)
+    xyz = points.xyz
+    out: list[bool] = []
+    for row in rows:
+        nb = _steeper_neighbour(xyz, points.ray_index, points.origin_m, int(row), side)
+        out.append(
+            nb >= 0
+            and side * float(xyz[nb, 1]) < side * float(xyz[int(row), 1])
+            and float(xyz[nb, 2]) >= top - margin
+        )
+    return out
+
+
+def _face_of_cluster(
+    lateral: FloatArray, z: FloatArray, tol: float
+) -> tuple[IntArray, float, float]:
+    """Indices of the vertical-face points of one cluster, the face's ``|y|`` and the top's z.
 
     The lowest points of the cluster lie on the face (the top of the frame is its
     highest part), so the face's lateral distance is the median ``|y|`` of the
@@ -221,7 +403,8 @@ def _face_of_cluster(lateral: FloatArray, z: FloatArray, tol: float) -> tuple[In
     shrunk to three robust standard deviations of the face's own spread. If the
     cluster also holds the frame's top (points beyond the face), points as high
     as that top are dropped: near the edge the top is within ``tol`` of the face
-    but lies outward of it.
+    but lies outward of it. The top's height is the median z of those points
+    beyond (NaN without any): what far faces are told apart from their top by.
     """
     # The lowest third, not half: far away the face has few rays and the top many.
     lowest = np.argsort(z, kind="stable")[: max(1, len(z) // 3)]
@@ -235,19 +418,53 @@ def _face_of_cluster(lateral: FloatArray, z: FloatArray, tol: float) -> tuple[In
     tol = min(tol, max(3.0 * sigma, _MIN_FACE_TOL_M))
     on_face = dev <= tol
     beyond = lateral > y_face + tol
+    z_top = float("nan")
     if np.any(beyond):
         z_top = float(np.median(z[beyond]))
         on_face &= z < z_top - tol
     idx = np.flatnonzero(on_face)
     if len(idx) == 0:
-        return idx, float("nan")
-    return idx, float(np.median(lateral[idx]))
+        return idx, float("nan"), z_top
+    return idx, float(np.median(lateral[idx])), z_top
 
 
-def frame_face_points_reference(points: ScanPoints, config: ScanConfig) -> FacePoints:
+def _dot_sigma(xyz: FloatArray, origin: FloatArray | None, config: ScanConfig) -> FloatArray:
+    """Lateral σ (m) of each face point from its own ray: range noise along the ray, on ``|y|``.
+
+    σ_r = hypot(range_sigma_m, range_sigma_per_m·r) along a ray of range r; a
+    ray dipping below the horizontal moves the point laterally by cos φ of it
+    (on a vertical face: lateral / range). Without the laser's position the
+    range is taken as ``|y|`` and the ray as horizontal.
+    """
+    if origin is None:
+        r = np.abs(xyz[:, 1])
+        return np.asarray(np.hypot(config.range_sigma_m, config.range_sigma_per_m * r), float)
+    d = xyz - origin
+    r = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+    lat = np.abs(d[:, 1])
+    return np.asarray(np.hypot(config.range_sigma_m, config.range_sigma_per_m * r) * lat / r, float)
+
+
+def _learned_top(tops: dict[int, float], faces_y: dict[int, float], top_z_m: float) -> float:
+    """The top height for this scan's sparse faces: the nearer dense face's, else ``top_z_m``."""
+    seen = [
+        (faces_y[s], tops[s])
+        for s in (LEFT, RIGHT)
+        if math.isfinite(tops.get(s, math.nan)) and math.isfinite(faces_y[s])
+    ]
+    if seen:
+        return min(seen)[1]
+    return top_z_m
+
+
+def frame_face_points_reference(
+    points: ScanPoints, config: ScanConfig, top_z_m: float = float("nan")
+) -> FacePoints:
     """Readable reference of :func:`frame_face_points` (the tests hold the fast one to it).
 
     Band filter on base_link z, then per side the nearest cluster's vertical face.
+    Dense clusters first: their top's height tells the sparse (far) faces from
+    their tops; ``top_z_m`` is used when no dense face of this scan shows it.
 
     Clutter far away in the same band (room walls) and the opposite frame on the
     other side are separate clusters in ``|y|``; a lone nearer point (fewer than
@@ -256,47 +473,79 @@ def frame_face_points_reference(points: ScanPoints, config: ScanConfig) -> FaceP
     lo, hi = config.frame_band_m
     z = points.xyz[:, 2]
     band = np.flatnonzero((z >= lo) & (z <= hi))
-    chosen: list[IntArray] = []
-    sides: list[npt.NDArray[np.int8]] = []
-    face_y: dict[int, float] = {LEFT: float("nan"), RIGHT: float("nan")}
+    clusters: dict[int, tuple[IntArray, FloatArray]] = {}
     for side in (LEFT, RIGHT):
         on_side = band[side * points.xyz[band, 1] > 0.0]
         if len(on_side) == 0:
             continue
         lateral = np.abs(points.xyz[on_side, 1])
-        cluster = _nearest_cluster(
-            lateral, config.cluster_gap_m, config.cluster_gap_per_m, config.min_cluster_points
-        )
-        if len(cluster) == 0:
+        gap, per_m = config.cluster_gap_m, config.cluster_gap_per_m
+        cluster = _nearest_cluster(lateral, gap, per_m, 1)
+        lone_ok = len(cluster) == 1 and _lone_ray_ok(points, int(on_side[cluster[0]]), side, config)
+        if len(cluster) < config.min_cluster_points and not lone_ok:
+            cluster = _nearest_cluster(lateral, gap, per_m, config.min_cluster_points)
+        if len(cluster):
+            clusters[side] = (on_side[cluster], lateral[cluster])
+    picked: dict[int, IntArray] = {}
+    bias: dict[int, list[float]] = {}
+    face_y: dict[int, float] = {LEFT: float("nan"), RIGHT: float("nan")}
+    tops: dict[int, float] = {}
+    for side, (rows, lateral) in clusters.items():
+        if len(rows) >= config.sparse_face_points:
+            face, y_face, tops[side] = _face_of_cluster(lateral, z[rows], config.face_tolerance_m)
+            if len(face):
+                picked[side], face_y[side] = rows[face], y_face
+                bias[side] = [0.0] * len(face)
+    scan_top = _learned_top(tops, face_y, float("nan"))
+    top_learned = scan_top if math.isfinite(scan_top) else top_z_m
+    # the nearer sparse face first: a flat top above its face serves the farther one
+    sparse = [s for s in (LEFT, RIGHT) if s in clusters]
+    sparse = [s for s in sparse if len(clusters[s][0]) < config.sparse_face_points]
+    sparse.sort(key=lambda s: float(np.min(clusters[s][1])))
+    for side in sparse:
+        rows, lateral = clusters[side]
+        margin = config.sparse_top_margin_m
+        top = _sparse_top(z[rows], margin, top_learned)
+        behind = np.array(_behind_top(points, rows, side, top, margin), dtype=bool)
+        face, y_face = _sparse_face(lateral, z[rows], margin, top, behind)
+        if len(face):
+            picked[side], face_y[side] = rows[face], y_face
+            bias[side] = [_profile_bias(float(v), top, config) for v in z[rows[face]]]
+            if not math.isfinite(top_learned) and np.sum(z[rows] >= top - margin) >= 2:
+                scan_top = top_learned = top  # a flat run of top above a face: the top
             continue
-        if len(cluster) < config.sparse_face_points:
-            face, y_face = _sparse_face(
-                lateral[cluster], points.xyz[on_side[cluster], 2], config.sparse_top_margin_m
-            )
-        else:
-            face, y_face = _face_of_cluster(
-                lateral[cluster], points.xyz[on_side[cluster], 2], config.face_tolerance_m
-            )
-        if len(face) == 0:
+        if not math.isfinite(top):
             continue
-        picked = on_side[cluster[face]]
-        chosen.append(picked)
-        sides.append(np.full(len(picked), side, dtype=np.int8))
-        face_y[side] = y_face
-    if chosen:
-        sel = np.concatenate(chosen)
-        side_arr = np.concatenate(sides)
+        at_top = np.flatnonzero(z[rows] >= top - margin)
+        if len(at_top) == 0:
+            continue
+        t = int(at_top[np.argmin(lateral[at_top])])
+        nb = _below_band_face(points, int(rows[t]), side, float(lateral[t]), config)
+        if nb >= 0:
+            picked[side] = np.array([nb], dtype=np.int64)
+            face_y[side] = abs(float(points.xyz[nb, 1]))
+            bias[side] = [_profile_bias(float(z[nb]), top, config)]
+    order = [s for s in (LEFT, RIGHT) if s in picked]
+    if order:
+        sel = np.concatenate([picked[s] for s in order])
+        side_arr = np.concatenate([np.full(len(picked[s]), s, dtype=np.int8) for s in order])
+        bias_arr = np.array([b for s in order for b in bias[s]], dtype=np.float64)
     else:
         sel = np.empty(0, dtype=np.int64)
         side_arr = np.empty(0, dtype=np.int8)
+        bias_arr = np.empty(0, dtype=np.float64)
+    xyz = points.xyz[sel]
     return FacePoints(
-        xyz=points.xyz[sel],
+        xyz=xyz,
         side=side_arr,
         stamps_ns=points.stamps_ns[sel],
         ray_index=points.ray_index[sel],
         scan_stamp_ns=points.scan_stamp_ns,
         n_band=len(band),
         face_y_m=face_y,
+        sigma_m=_dot_sigma(xyz, points.origin_m, config),
+        bias_m=bias_arr,
+        top_z_m=scan_top,
     )
 
 
@@ -380,6 +629,8 @@ def scan_points_base(scan: Scan, mount: Mount) -> ScanPoints:
         scan_stamp_ns=int(scan.stamp_ns),
         n_rays=n,
         invalid=invalid,
+        origin_m=np.asarray(mount.translation, dtype=np.float64),
+        angle_step_rad=abs(float(scan.angle_increment)),
     )
 
 
@@ -406,19 +657,28 @@ def _nearest_cluster_seq(
     return []
 
 
+def _sparse_top_seq(z: list[float], margin: float, z_top: float) -> float:
+    """``_sparse_top`` on a list."""
+    if math.isfinite(z_top):
+        return z_top
+    if len(z) < 2:
+        return float("nan")
+    cut = max(z) - margin
+    return _median_seq([v for v in z if v >= cut])
+
+
 def _sparse_face_seq(
-    lateral: list[float], z: list[float], margin: float
+    lateral: list[float], z: list[float], margin: float, top: float, behind_top: list[bool]
 ) -> tuple[list[int], float]:
     """``_sparse_face`` on lists (same steps, same order of float operations)."""
+    if not math.isfinite(top):
+        return [], float("nan")
     n = len(z)
-    z_top = max(z) - margin
-    z_cut = _median_seq([v for v in z if v >= z_top]) - margin
-    low = [v < z_cut for v in z]
+    z_cut = top - margin
+    low = [z[i] < z_cut and not behind_top[i] for i in range(n)]
     cand = [i for i in range(n) if low[i]]
     if not cand:
-        if n > 1:  # a flat run: the frame's top, its face unseen
-            return [], float("nan")
-        cand, low = [0], [True]
+        return [], float("nan")
     y0 = _median_seq([lateral[i] for i in cand])
     t = max(3.0 * 1.4826 * _median_seq([abs(lateral[i] - y0) for i in cand]), _MIN_FACE_TOL_M)
     idx = [i for i in range(n) if low[i] and abs(lateral[i] - y0) <= t]
@@ -427,7 +687,7 @@ def _sparse_face_seq(
 
 def _face_of_cluster_seq(
     lateral: list[float], z: list[float], tol: float
-) -> tuple[list[int], float]:
+) -> tuple[list[int], float, float]:
     """``_face_of_cluster`` on lists (same steps, same order of float operations)."""
     n = len(z)
     lowest = sorted(range(n), key=z.__getitem__)[: max(1, n // 3)]
@@ -439,21 +699,27 @@ def _face_of_cluster_seq(
     tol = min(tol, max(3.0 * sigma, _MIN_FACE_TOL_M))
     on_face = [d <= tol for d in dev]
     beyond = [z[i] for i in range(n) if lateral[i] > y_face + tol]
+    z_top = float("nan")
     if beyond:
-        z_cut = _median_seq(beyond) - tol
+        z_top = _median_seq(beyond)
+        z_cut = z_top - tol
         on_face = [f and z[i] < z_cut for i, f in enumerate(on_face)]
     idx = [i for i in range(n) if on_face[i]]
     if not idx:
-        return idx, float("nan")
-    return idx, _median_seq([lateral[i] for i in idx])
+        return idx, float("nan"), z_top
+    return idx, _median_seq([lateral[i] for i in idx]), z_top
 
 
-def frame_face_points(points: ScanPoints, config: ScanConfig) -> FacePoints:
+def frame_face_points(
+    points: ScanPoints, config: ScanConfig, top_z_m: float = float("nan")
+) -> FacePoints:
     """Band filter on base_link z, then per side the nearest cluster's vertical face.
 
-    Clutter far away in the same band (room walls) and the opposite frame on the
-    other side are separate clusters in ``|y|``; a lone nearer point (fewer than
-    ``config.min_cluster_points``) is skipped as noise.
+    Dense clusters first: their top's height tells the sparse (far) faces from
+    their tops; ``top_z_m`` (m, base_link z) is used when no dense face of this
+    scan shows it. Clutter far away in the same band (room walls) and the
+    opposite frame on the other side are separate clusters in ``|y|``; a lone
+    nearer point (fewer than ``config.min_cluster_points``) is skipped as noise.
     """
     lo, hi = config.frame_band_m
     xyz = points.xyz
@@ -462,40 +728,106 @@ def frame_face_points(points: ScanPoints, config: ScanConfig) -> FacePoints:
     band_i: list[int] = band.tolist()
     band_y: list[float] = xyz[band, 1].tolist()
     band_z: list[float] = xyz[band, 2].tolist()
-    chosen: list[int] = []
-    sides: list[int] = []
-    face_y: dict[int, float] = {LEFT: float("nan"), RIGHT: float("nan")}
+    clusters: dict[int, tuple[list[int], list[float]]] = {}
     for side in (LEFT, RIGHT):
         on_side = [k for k, y in enumerate(band_y) if side * y > 0.0]
         if not on_side:
             continue
         lateral = [abs(band_y[k]) for k in on_side]
-        cluster = _nearest_cluster_seq(
-            lateral, config.cluster_gap_m, config.cluster_gap_per_m, config.min_cluster_points
+        gap, per_m = config.cluster_gap_m, config.cluster_gap_per_m
+        cluster = _nearest_cluster_seq(lateral, gap, per_m, 1)
+        lone_ok = len(cluster) == 1 and _lone_ray_ok(
+            points, band_i[on_side[cluster[0]]], side, config
         )
-        if not cluster:
+        if len(cluster) < config.min_cluster_points and not lone_ok:
+            cluster = _nearest_cluster_seq(lateral, gap, per_m, config.min_cluster_points)
+        if cluster:
+            clusters[side] = ([on_side[c] for c in cluster], [lateral[c] for c in cluster])
+    picked: dict[int, list[int]] = {}  # rows of points.xyz
+    bias: dict[int, list[float]] = {}
+    face_y: dict[int, float] = {LEFT: float("nan"), RIGHT: float("nan")}
+    tops: dict[int, float] = {}
+    for side, (members, c_lat) in clusters.items():
+        if len(members) >= config.sparse_face_points:
+            c_z = [band_z[m] for m in members]
+            face, y_face, tops[side] = _face_of_cluster_seq(c_lat, c_z, config.face_tolerance_m)
+            if face:
+                picked[side] = [band_i[members[f]] for f in face]
+                face_y[side] = y_face
+                bias[side] = [0.0] * len(face)
+    scan_top = _learned_top(tops, face_y, float("nan"))
+    top_learned = scan_top if math.isfinite(scan_top) else top_z_m
+    margin = config.sparse_top_margin_m
+    sparse = [s for s in (LEFT, RIGHT) if s in clusters]
+    sparse = [s for s in sparse if len(clusters[s][0]) < config.sparse_face_points]
+    sparse.sort(key=lambda s: min(clusters[s][1]))
+    for side in sparse:
+        members, c_lat = clusters[side]
+        c_z = [band_z[m] for m in members]
+        rows = [band_i[m] for m in members]
+        top = _sparse_top_seq(c_z, margin, top_learned)
+        behind = _behind_top(points, rows, side, top, margin)
+        face, y_face = _sparse_face_seq(c_lat, c_z, margin, top, behind)
+        if face:
+            picked[side] = [rows[f] for f in face]
+            face_y[side] = y_face
+            bias[side] = [_profile_bias(c_z[f], top, config) for f in face]
+            if not math.isfinite(top_learned) and sum(v >= top - margin for v in c_z) >= 2:
+                scan_top = top_learned = top
             continue
-        c_lat = [lateral[c] for c in cluster]
-        c_z = [band_z[on_side[c]] for c in cluster]
-        if len(cluster) < config.sparse_face_points:
-            face, y_face = _sparse_face_seq(c_lat, c_z, config.sparse_top_margin_m)
-        else:
-            face, y_face = _face_of_cluster_seq(c_lat, c_z, config.face_tolerance_m)
-        if not face:
+        if not math.isfinite(top):
             continue
-        chosen.extend(band_i[on_side[cluster[f]]] for f in face)
-        sides.extend([side] * len(face))
-        face_y[side] = y_face
+        cut = top - margin
+        at_top = [i for i in range(len(c_z)) if c_z[i] >= cut]
+        if not at_top:
+            continue
+        t = min(at_top, key=c_lat.__getitem__)  # the first of the nearest, as np.argmin
+        nb = _below_band_face(points, rows[t], side, c_lat[t], config)
+        if nb >= 0:
+            picked[side] = [nb]
+            face_y[side] = abs(float(xyz[nb, 1]))
+            bias[side] = [_profile_bias(float(xyz[nb, 2]), top, config)]
+    chosen = [r for s in (LEFT, RIGHT) if s in picked for r in picked[s]]
+    sides = [s for s in (LEFT, RIGHT) if s in picked for _ in picked[s]]
     sel = np.array(chosen, dtype=np.int64)
+    sel_xyz = xyz[sel]
     return FacePoints(
-        xyz=xyz[sel],
+        xyz=sel_xyz,
         side=np.array(sides, dtype=np.int8),
         stamps_ns=points.stamps_ns[sel],
         ray_index=points.ray_index[sel],
         scan_stamp_ns=points.scan_stamp_ns,
         n_band=len(band),
         face_y_m=face_y,
+        sigma_m=_dot_sigma(sel_xyz, points.origin_m, config),
+        bias_m=np.array(
+            [b for s in (LEFT, RIGHT) if s in picked for b in bias[s]], dtype=np.float64
+        ),
+        top_z_m=scan_top,
     )
+
+
+class FrameTop:
+    """The frame's top height (base_link z, m) the recent dense faces showed: for far faces.
+
+    A far face's few rays are told from its top by this height; a scan whose
+    own dense face shows the top uses that, any other scan the median of the
+    last ``n`` scans that showed it (NaN before the first).
+    """
+
+    def __init__(self, n: int = 50) -> None:
+        self._recent: deque[float] = deque(maxlen=n)
+        self._value = float("nan")
+
+    def update(self, face: FacePoints) -> None:
+        """Take the top height ``face`` showed, if it showed one."""
+        if math.isfinite(face.top_z_m):
+            self._recent.append(face.top_z_m)
+            self._value = _median_seq(list(self._recent))
+
+    @property
+    def value(self) -> float:
+        return self._value
 
 
 @dataclass(frozen=True)
@@ -517,12 +849,14 @@ def extract_faces(
     faces: list[FacePoints] = []
     invalid = dict.fromkeys(INVALID_REASONS, 0)
     n_scans = 0
+    top = FrameTop()
     for scan in scans:
         n_scans += 1
         pts = scan_points_base(scan, mount)
         for k, v in pts.invalid.items():
             invalid[k] += v
-        fp = frame_face_points(pts, config)
+        fp = frame_face_points(pts, config, top.value)
+        top.update(fp)
         if len(fp):
             faces.append(fp)
     n_left = sum(int(np.sum(f.side == LEFT)) for f in faces)

@@ -124,7 +124,7 @@ import numpy as np
 import numpy.typing as npt
 
 from wsr_gtsam.config import Config, as_array
-from wsr_gtsam.core.dots import interpolate_poses
+from wsr_gtsam.core.dots import graph_dot_sigma, interpolate_poses
 from wsr_gtsam.core.metrics import counter_clockwise
 from wsr_gtsam.core.model import wrap as wrap_scalar
 from wsr_gtsam.core.model import wrap_angle
@@ -194,6 +194,10 @@ class AnchoredDots:
     # laser height above the dot (m, base_link z; D,): sets how far a roll or
     # pitch of the bracket moves the dot
     drop: FloatArray | None = None
+    # lateral σ from each dot's own ray and its signed profile-bias bound (m;
+    # core.scan.FacePoints): read by core.dots.graph_dot_sigma; None: not carried
+    sigma: FloatArray | None = None
+    bias: FloatArray | None = None
 
     def __len__(self) -> int:
         return len(self.key)
@@ -255,6 +259,8 @@ class AnchoredDots:
             self.key[mask], self.offset[mask], self.origin[mask], self.side[mask],
             self.stamps_ns[mask], self.lateral_dir[mask],
             None if self.drop is None else self.drop[mask],
+            None if self.sigma is None else self.sigma[mask],
+            None if self.bias is None else self.bias[mask],
         )  # fmt: skip
 
 
@@ -280,6 +286,8 @@ def anchor_dots(
     key_stamps_ns: npt.ArrayLike,
     *,
     drop_m: npt.ArrayLike | None = None,
+    sigma_m: npt.ArrayLike | None = None,
+    bias_m: npt.ArrayLike | None = None,
 ) -> AnchoredDots:
     """Tie base_link face dots to keyframes through a full-rate trajectory.
 
@@ -328,6 +336,8 @@ def anchor_dots(
         stamps_ns=ts,
         lateral=np.stack([-s, c], axis=1),
         drop=drop,
+        sigma=None if sigma_m is None else np.asarray(sigma_m, dtype=float).ravel(),
+        bias=None if bias_m is None else np.asarray(bias_m, dtype=float).ravel(),
     )
 
 
@@ -1225,7 +1235,6 @@ def solve_window_graph(
         b0 = np.mean([p[1] for p in gyro.stationary_bias]) if gyro.stationary_bias else 0.0
         values.insert(KEY_G, np.array([1.0]))
         values.insert(B(0), np.array([b0]))
-    rng_sigma = np.hypot(wc.dot_sigma_m, wc.dot_sigma_per_m * dots.range_m)
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(wc.max_iterations)
     params.setRelativeErrorTol(1e-7)
@@ -1283,6 +1292,9 @@ def solve_window_graph(
             gate = wc.initial_gate_m * (g_lo / max(wc.initial_gate_m, 1e-9)) ** frac
             edge_of, r = associate(xy, orig, model.corners(values), gate)
             edge_of = np.where(in_stage, edge_of, -1)
+            rng_sigma = graph_dot_sigma(
+                dots.range_m, dots.sigma, dots.bias, edge_of, wc.dot_sigma_m, wc.dot_sigma_per_m
+            )
             ok = edge_of >= 0
             scale = wc.loss_scale_m * rng_sigma / wc.dot_sigma_m
             weights = np.where(ok, 1.0 / (1.0 + (np.nan_to_num(r) / scale) ** 2), 0.0)
@@ -1914,6 +1926,8 @@ def problem_from_estimator(
     dots = anchor_dots(
         st[inside], fa.xyz[inside, :2], fa.side[inside], sensor_base_xy, ekf.stamps_ns, ekf.poses,
         key_stamps, drop_m=drop,
+        sigma_m=None if fa.sigma_m is None else fa.sigma_m[inside],
+        bias_m=None if fa.bias_m is None else fa.bias_m[inside],
     )  # fmt: skip
     imu_t, imu_w = estimator.imu_samples()
     if len(imu_t) < 2:

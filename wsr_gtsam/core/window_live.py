@@ -110,6 +110,7 @@ import numpy as np
 import numpy.typing as npt
 
 from wsr_gtsam.config import Config
+from wsr_gtsam.core.dots import graph_dot_sigma
 from wsr_gtsam.core.metrics import counter_clockwise
 from wsr_gtsam.core.model import wrap_angle
 from wsr_gtsam.core.shape import WindowShape
@@ -426,7 +427,6 @@ class LiveWindowGraph:
             values.insert(X(k), gtsam.Pose2(*poses[k]))
 
         dots = problem.dots
-        rng_sigma = np.hypot(wc.dot_sigma_m, wc.dot_sigma_per_m * dots.range_m)
         xy = dots.world(poses, mount_lateral_of(values), mount_rotation_of(values))
         orig = place_dots(poses, dots.key, dots.origin)
         # the old keyframes sit near the answer already: the batch's final gate;
@@ -434,6 +434,9 @@ class LiveWindowGraph:
         edge_of, r = associate(xy, orig, model.corners(values), max(wc.initial_gate_m, wc.gate_m))
         old = dots.key < n_old
         edge_of = np.where(old & ~(np.abs(np.nan_to_num(r, nan=np.inf)) <= wc.gate_m), -1, edge_of)
+        rng_sigma = graph_dot_sigma(
+            dots.range_m, dots.sigma, dots.bias, edge_of, wc.dot_sigma_m, wc.dot_sigma_per_m
+        )
         ok = edge_of >= 0
         scale = wc.loss_scale_m * rng_sigma / wc.dot_sigma_m
         weights = np.where(ok, 1.0 / (1.0 + (np.nan_to_num(r) / scale) ** 2), 0.0)

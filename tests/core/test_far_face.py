@@ -1,0 +1,77 @@
+"""Far-face extraction at every standoff: noise-free scans across real frame profiles.
+
+A far face seen across the glass gets a ray every ``r·step`` of height; at some
+standoffs no ray lands on the in-band part of its face and the one that clears
+the top edge lands on the top, up to a frame width outward. Every far-face dot
+the extraction keeps must lie on the face (within 2 mm) or carry a σ that
+covers its error.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tests.core.synthetic_scans import (
+    FrameProfile,
+    bead_profile,
+    bevel_profile,
+    box_profile,
+    profile_scan,
+)
+from wsr_gtsam.config import ScanConfig
+from wsr_gtsam.core.scan import (
+    LEFT,
+    FrameTop,
+    frame_face_points,
+    frame_face_points_reference,
+    scan_points_base,
+)
+from wsr_gtsam.records import Mount
+
+STANDOFFS_M = np.arange(0.5, 4.0 + 1e-9, 0.002)  # 2 mm steps
+PROFILES = (box_profile(), bevel_profile(), bead_profile())
+TOL_M = 0.002
+
+
+def _dot_sigma(face, k: int) -> float:  # type: ignore[no-untyped-def]
+    """The σ a dot carries: its own ray σ and its profile-bias bound in quadrature."""
+    return float(np.hypot(face.sigma_m[k], face.bias_m[k]))
+
+
+@pytest.mark.parametrize("step_deg", [0.45, 0.9])
+@pytest.mark.parametrize("profile", PROFILES, ids=lambda p: p.name)
+def test_every_far_face_dot_is_on_the_face_or_says_how_far_it_may_be(
+    profile: FrameProfile, step_deg: float
+) -> None:
+    cfg, mount = ScanConfig(), Mount()
+    top = FrameTop()
+    bad: list[str] = []
+    n_seen = n_face_rays = 0
+    for i, far in enumerate(STANDOFFS_M):
+        pts = scan_points_base(profile_scan(profile, float(far), step_deg=step_deg), mount)
+        face = frame_face_points(pts, cfg, top.value)
+        top.update(face)
+        if i % 50 == 0:  # the readable reference agrees (the full check is in test_scan)
+            ref = frame_face_points_reference(pts, cfg, top.value)
+            np.testing.assert_array_equal(ref.xyz, face.xyz)
+            np.testing.assert_array_equal(ref.sigma_m, face.sigma_m)
+            np.testing.assert_array_equal(ref.bias_m, face.bias_m)
+        on_far = np.flatnonzero(face.side == LEFT)
+        n_seen += len(on_far) > 0
+        # a ray landed on the face (or its bead) in the band, clear of the top's margin
+        y, z = pts.xyz[:, 1], pts.xyz[:, 2]
+        lo, z_top = cfg.frame_band_m[0], max(zz for _, zz in profile.points)
+        n_face_rays += bool(
+            np.any((y > far - 0.01) & (y < far + 1e-6) & (z >= lo) & (z < z_top - 0.004))
+        )
+        for k in on_far:
+            err = abs(float(face.xyz[k, 1]) - far)
+            if err > TOL_M and _dot_sigma(face, k) < err:
+                bad.append(
+                    f"{far:.3f} m: {err * 1e3:.1f} mm off, σ {_dot_sigma(face, k) * 1e3:.1f}"
+                )
+    assert not bad, f"{len(bad)} far dots off the face beyond their σ, e.g. {bad[:5]}"
+    # and the far face is still seen where a ray lands on it: dropping every far
+    # ray would pass the above
+    assert n_seen >= 0.95 * n_face_rays > 0.3 * len(STANDOFFS_M)
