@@ -16,6 +16,7 @@ The three stages of Figure 11 are the same code with different poses:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -27,6 +28,8 @@ from wsr_gtsam.errors import EstimationError, InputError
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
+
+_MIN_PIN_DOTS = 10  # dots on each side of the comparison before the data may pin a bias
 
 
 @dataclass(frozen=True)
@@ -219,6 +222,7 @@ def graph_dot_sigma(
     edge_of: IntArray | None,
     floor_m: float,
     per_m: float,
+    residual_m: FloatArray | None = None,
 ) -> FloatArray:
     """σ (m) of each dot's residual to its edge in the window graph.
 
@@ -228,9 +232,14 @@ def graph_dot_sigma(
     edge or a bead) is not: it moves every such dot of an edge the same way,
     whatever the number of dots. The ``n`` dots of one edge (``edge_of``) whose
     bias bounds have one sign therefore share it as one correlated term: each
-    carries ``σ² + n·bias²``, so together they pin that edge no better than
-    one dot with σ = bias, however many there are (the exact information of
-    ``n`` equal dots with a common error of σ_b is 1/(σ_b² + σ²/n)). Without
+    carries ``σ² + n·b²``, so together they pin that edge no better than one
+    dot with σ = b, however many there are (the exact information of ``n``
+    equal dots with a common error of σ_b is 1/(σ_b² + σ²/n)).
+
+    ``b`` is the bias bound, unless the data pin the bias: with the dots'
+    signed distances to their edges (``residual_m``), the group's median offset
+    from the same edge's unbiased (dense-face) dots, m ± s, measures it, and
+    ``b`` shrinks to ``hypot(m, 2 s)`` where that is smaller. Without
     ``edge_of`` (no association yet) the bias enters once per dot.
     """
     base = np.asarray(np.hypot(floor_m, per_m * np.asarray(range_m, dtype=float)), dtype=float)
@@ -239,16 +248,30 @@ def graph_dot_sigma(
         base = np.where(np.isfinite(own), own, base)
     if bias_m is None:
         return base
-    b = np.asarray(bias_m, dtype=float)
-    biased = b != 0.0
-    if not np.any(biased):
+    b = np.abs(np.asarray(bias_m, dtype=float))
+    sign = np.sign(np.asarray(bias_m, dtype=float))
+    if not np.any(b > 0.0):
         return base
     n = np.ones(len(b))
     if edge_of is not None:
         e = np.asarray(edge_of, dtype=np.int64)
-        grp = np.flatnonzero(biased & (e >= 0))
-        if len(grp):
-            key = 2 * e[grp] + (b[grp] > 0)
-            _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
-            n[grp] = counts[inv]
+        r = None if residual_m is None else np.asarray(residual_m, dtype=float)
+        b = b.copy()
+        for j in np.unique(e[(e >= 0) & (b > 0.0)]):
+            ref = np.flatnonzero((e == j) & (b == 0.0))
+            for sg in (-1.0, 1.0):
+                grp = np.flatnonzero((e == j) & (sign == sg))
+                if len(grp) == 0:
+                    continue
+                n[grp] = len(grp)
+                if r is None or len(grp) < _MIN_PIN_DOTS or len(ref) < _MIN_PIN_DOTS:
+                    continue
+                rg, rr = r[grp], r[ref]
+                m = float(np.median(rg) - np.median(rr))
+                s = 1.4826 * math.hypot(
+                    float(np.median(np.abs(rg - np.median(rg)))) / math.sqrt(len(rg)),
+                    float(np.median(np.abs(rr - np.median(rr)))) / math.sqrt(len(rr)),
+                )
+                pinned = math.hypot(m, 2.0 * s)
+                b[grp] = np.minimum(b[grp], pinned)
     return np.asarray(np.sqrt(base**2 + n * b**2), dtype=float)

@@ -393,7 +393,7 @@ def _behind_top(
 
 
 def _face_of_cluster(
-    lateral: FloatArray, z: FloatArray, tol: float
+    lateral: FloatArray, z: FloatArray, tol: float, margin: float
 ) -> tuple[IntArray, float, float]:
     """Indices of the vertical-face points of one cluster, the face's ``|y|`` and the top's z.
 
@@ -406,8 +406,12 @@ def _face_of_cluster(
     but lies outward of it. The top's height is the median z of those points
     beyond (NaN without any): what far faces are told apart from their top by.
     """
-    # The lowest third, not half: far away the face has few rays and the top many.
-    lowest = np.argsort(z, kind="stable")[: max(1, len(z) // 3)]
+    # The points clearly below the top's flat run (a low face seen from near gets
+    # two or three rays and the wide top a dozen); without them the lowest third,
+    # not half: far away the face has few rays and the top many.
+    high = z >= float(np.max(z)) - margin
+    below = np.flatnonzero(z < float(np.median(z[high])) - margin)
+    lowest = below if len(below) else np.argsort(z, kind="stable")[: max(1, len(z) // 3)]
     y_face = float(np.median(lateral[lowest]))
     dev = np.abs(lateral - y_face)
     # Shrink the tolerance to the face's own spread (MAD): on clean data a top
@@ -443,6 +447,21 @@ def _dot_sigma(xyz: FloatArray, origin: FloatArray | None, config: ScanConfig) -
     r = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
     lat = np.abs(d[:, 1])
     return np.asarray(np.hypot(config.range_sigma_m, config.range_sigma_per_m * r) * lat / r, float)
+
+
+def _is_dense(z: list[float], config: ScanConfig) -> bool:
+    """Is a cluster (its heights, m) a dense face: many points, some clearly below its top?
+
+    A cluster of the top's flat run alone (a low face seen from near: its face
+    rays below the band, the wide top lit by a dozen) has none below; it goes the
+    sparse way, where the face is looked for under the top's edge.
+    """
+    if len(z) < config.sparse_face_points:
+        return False
+    margin = config.sparse_top_margin_m
+    hi_cut = max(z) - margin
+    z_cut = _median_seq([v for v in z if v >= hi_cut]) - margin
+    return any(v < z_cut for v in z)
 
 
 def _learned_top(tops: dict[int, float], faces_y: dict[int, float], top_z_m: float) -> float:
@@ -490,17 +509,19 @@ def frame_face_points_reference(
     bias: dict[int, list[float]] = {}
     face_y: dict[int, float] = {LEFT: float("nan"), RIGHT: float("nan")}
     tops: dict[int, float] = {}
+    dense = {s: _is_dense(z[rows].tolist(), config) for s, (rows, _) in clusters.items()}
     for side, (rows, lateral) in clusters.items():
-        if len(rows) >= config.sparse_face_points:
-            face, y_face, tops[side] = _face_of_cluster(lateral, z[rows], config.face_tolerance_m)
+        if dense[side]:
+            face, y_face, tops[side] = _face_of_cluster(
+                lateral, z[rows], config.face_tolerance_m, config.sparse_top_margin_m
+            )
             if len(face):
                 picked[side], face_y[side] = rows[face], y_face
                 bias[side] = [0.0] * len(face)
     scan_top = _learned_top(tops, face_y, float("nan"))
     top_learned = scan_top if math.isfinite(scan_top) else top_z_m
     # the nearer sparse face first: a flat top above its face serves the farther one
-    sparse = [s for s in (LEFT, RIGHT) if s in clusters]
-    sparse = [s for s in sparse if len(clusters[s][0]) < config.sparse_face_points]
+    sparse = [s for s in (LEFT, RIGHT) if s in clusters and not dense[s]]
     sparse.sort(key=lambda s: float(np.min(clusters[s][1])))
     for side in sparse:
         rows, lateral = clusters[side]
@@ -686,11 +707,15 @@ def _sparse_face_seq(
 
 
 def _face_of_cluster_seq(
-    lateral: list[float], z: list[float], tol: float
+    lateral: list[float], z: list[float], tol: float, margin: float
 ) -> tuple[list[int], float, float]:
     """``_face_of_cluster`` on lists (same steps, same order of float operations)."""
     n = len(z)
-    lowest = sorted(range(n), key=z.__getitem__)[: max(1, n // 3)]
+    hi_cut = max(z) - margin
+    z_cut = _median_seq([v for v in z if v >= hi_cut]) - margin
+    lowest = [i for i in range(n) if z[i] < z_cut]
+    if not lowest:
+        lowest = sorted(range(n), key=z.__getitem__)[: max(1, n // 3)]
     y_face = _median_seq([lateral[i] for i in lowest])
     dev = [abs(v - y_face) for v in lateral]
     near = sorted(d for d in dev if d <= tol)
@@ -747,10 +772,13 @@ def frame_face_points(
     bias: dict[int, list[float]] = {}
     face_y: dict[int, float] = {LEFT: float("nan"), RIGHT: float("nan")}
     tops: dict[int, float] = {}
+    dense = {s: _is_dense([band_z[m] for m in mem], config) for s, (mem, _) in clusters.items()}
     for side, (members, c_lat) in clusters.items():
-        if len(members) >= config.sparse_face_points:
+        if dense[side]:
             c_z = [band_z[m] for m in members]
-            face, y_face, tops[side] = _face_of_cluster_seq(c_lat, c_z, config.face_tolerance_m)
+            face, y_face, tops[side] = _face_of_cluster_seq(
+                c_lat, c_z, config.face_tolerance_m, config.sparse_top_margin_m
+            )
             if face:
                 picked[side] = [band_i[members[f]] for f in face]
                 face_y[side] = y_face
@@ -758,8 +786,7 @@ def frame_face_points(
     scan_top = _learned_top(tops, face_y, float("nan"))
     top_learned = scan_top if math.isfinite(scan_top) else top_z_m
     margin = config.sparse_top_margin_m
-    sparse = [s for s in (LEFT, RIGHT) if s in clusters]
-    sparse = [s for s in sparse if len(clusters[s][0]) < config.sparse_face_points]
+    sparse = [s for s in (LEFT, RIGHT) if s in clusters and not dense[s]]
     sparse.sort(key=lambda s: min(clusters[s][1]))
     for side in sparse:
         members, c_lat = clusters[side]
