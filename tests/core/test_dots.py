@@ -12,6 +12,7 @@ from wsr_gtsam.config import ScanConfig
 from wsr_gtsam.core.dots import (
     anchor_dots,
     compose_points,
+    graph_dot_sigma,
     interpolate_poses,
     near_side_mask,
     place,
@@ -114,3 +115,41 @@ def test_true_poses_place_every_dot_on_the_outline(corners, mount, direction) ->
     expect_side = -1 if direction == "ccw" else 1
     assert np.mean(dots.side[near] == expect_side) > 0.95
     assert np.median(dots.lateral_m[near]) == pytest.approx(0.15, abs=1e-6)
+
+
+def test_graph_sigma_is_the_dots_own_where_known() -> None:
+    r = np.array([0.3, 2.0, 2.0])
+    sig = graph_dot_sigma(r, np.array([0.004, np.nan, 0.01]), None, None, 0.005, 0.005)
+    np.testing.assert_allclose(sig, [0.004, np.hypot(0.005, 0.01), 0.01])
+
+
+@pytest.mark.parametrize("n", [10, 100, 1000])
+def test_a_shared_profile_bias_pins_an_edge_no_better_than_one_dot(n: int) -> None:
+    """n far dots of one edge with a bias bound b: together the information of σ ≈ b."""
+    b = 0.008
+    r = np.full(n, 2.0)
+    sig = graph_dot_sigma(r, np.full(n, 0.003), np.full(n, -b), np.zeros(n, np.int64), 0.005, 0.005)
+    info = float(np.sum(1.0 / sig**2))
+    assert info == pytest.approx(1.0 / (b**2 + 0.003**2 / n)) and info < 1.0 / b**2
+    # ... but each independently when not associated (no edge known yet)
+    alone = graph_dot_sigma(r, np.full(n, 0.003), np.full(n, -b), None, 0.005, 0.005)
+    np.testing.assert_allclose(alone, np.hypot(0.003, b))
+
+
+def test_a_profile_bias_the_data_pin_shrinks() -> None:
+    """The biased dots agree with the same edge's dense-face dots: the bias is measured small."""
+    rng = np.random.default_rng(0)
+    n = 400
+    edge = np.zeros(2 * n, np.int64)
+    bias = np.concatenate([np.zeros(n), np.full(n, 0.01)])
+    res = rng.normal(0.0, 0.003, 2 * n)
+    kw = dict(sigma_m=np.full(2 * n, 0.003), bias_m=bias, edge_of=edge, floor_m=0.005, per_m=0.0)
+    pinned = graph_dot_sigma(np.ones(2 * n), residual_m=res, **kw)  # type: ignore[arg-type]
+    bound = graph_dot_sigma(np.ones(2 * n), **kw)  # type: ignore[arg-type]
+    info_pinned = float(np.sum(1.0 / pinned[n:] ** 2))
+    assert info_pinned > 10.0 * float(np.sum(1.0 / bound[n:] ** 2))
+    # an offset the data show (5 mm outward) is kept as the shared term
+    off = res + np.concatenate([np.zeros(n), np.full(n, 0.005)])
+    shown = graph_dot_sigma(np.ones(2 * n), residual_m=off, **kw)  # type: ignore[arg-type]
+    assert 1.0 / float(np.sum(1.0 / shown[n:] ** 2)) >= 0.004**2
+    np.testing.assert_array_equal(pinned[:n], np.full(n, 0.003))

@@ -75,3 +75,35 @@ def test_every_far_face_dot_is_on_the_face_or_says_how_far_it_may_be(
     # and the far face is still seen where a ray lands on it: dropping every far
     # ray would pass the above
     assert n_seen >= 0.95 * n_face_rays > 0.3 * len(STANDOFFS_M)
+
+
+@pytest.mark.parametrize("height_m", [0.17, 0.21])
+@pytest.mark.parametrize(
+    "profile",
+    [box_profile(height=0.012, width=0.06), box_profile(), bevel_profile()],
+    ids=lambda p: f"{p.name}{max(z for _, z in p.points) * 1e3:.0f}",
+)
+def test_near_face_dots_are_on_the_face_or_say_how_far_they_may_be(
+    profile: FrameProfile, height_m: float
+) -> None:
+    """The followed frame at 0.15–0.35 m: a low face gets two rays, its wide top a dozen.
+
+    (A bead at the face's foot is not covered here: the dense face takes its
+    lowest points, on the bead, with no bias bound.)
+    """
+    cfg, mount = ScanConfig(), Mount(translation=(0.0, 0.0, height_m))
+    bad: list[str] = []
+    n_seen = 0
+    near_m = np.arange(0.15, 0.35, 0.002)
+    for near in near_m:
+        scan = profile_scan(profile, 1.5, near_m=float(near), step_deg=0.66, height_m=height_m)
+        face = frame_face_points(scan_points_base(scan, mount), cfg)
+        on_near = np.flatnonzero(face.side == -1)
+        n_seen += len(on_near) > 0
+        for k in on_near:
+            err = abs(abs(float(face.xyz[k, 1])) - near)
+            if err > TOL_M and _dot_sigma(face, k) < err:
+                sig = _dot_sigma(face, k)
+                bad.append(f"{near:.3f} m: {err * 1e3:.1f} mm off, σ {sig * 1e3:.1f}")
+    assert not bad, f"{len(bad)} near dots off the face beyond their σ, e.g. {bad[:5]}"
+    assert n_seen > 0.8 * len(near_m)
