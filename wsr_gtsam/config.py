@@ -204,7 +204,8 @@ class WindowGraphConfig:
     use_imu: bool = False
     dot_sigma_m: float = 0.005
     loss_scale_m: float = 0.01
-    # --- below: window_graph.py (issue 5); σ of a dot = hypot(dot_sigma_m, dot_sigma_per_m·range)
+    # --- below: window_graph.py (issue 5); σ of a dot = its own from its ray (scan.range_sigma_*,
+    # core.dots.graph_dot_sigma), hypot(dot_sigma_m, dot_sigma_per_m·range) where it has none
     dot_sigma_per_m: float = 0.005  # range-proportional part (RPLIDAR: ~0.5–1 % of range)
     summary: Literal["quadratic", "stacked", "per_dot"] = "quadratic"  # dot factor form
     # quadratic summaries and the odometry edge of a keyframe in one factor (speed)
@@ -245,6 +246,9 @@ class WindowGraphConfig:
     stage_m: float = 2.0  # batch solve over growing prefixes of this much path, doubling
     stage_max_step_m: float = 1.5  # ... adding at most this much path per stage
     systematic_sigma_m: float = 0.001  # floor (quadrature) on reported side/corner σ
+    # far dots' profile-bias bounds (scan.top_edge_m, scan.bead_height_m) as one shared
+    # term per edge and sign, shrunk where the data pin it (core.dots.graph_dot_sigma)
+    profile_bias: bool = True
     # frame_loops.py: loops measured by aligning the dots near x_s and x_e
     loop_radius_m: float = 0.4  # path either side of a loop end whose dots are aligned
     loop_drift_per_m: float = 0.03  # EKF relative-pose σ after a loop (and the search gate) per m

@@ -1293,7 +1293,13 @@ def solve_window_graph(
             edge_of, r = associate(xy, orig, model.corners(values), gate)
             edge_of = np.where(in_stage, edge_of, -1)
             rng_sigma = graph_dot_sigma(
-                dots.range_m, dots.sigma, dots.bias, edge_of, wc.dot_sigma_m, wc.dot_sigma_per_m, r
+                dots.range_m,
+                dots.sigma,
+                dots.bias if wc.profile_bias else None,
+                edge_of,
+                wc.dot_sigma_m,
+                wc.dot_sigma_per_m,
+                r,
             )
             ok = edge_of >= 0
             scale = wc.loss_scale_m * rng_sigma / wc.dot_sigma_m

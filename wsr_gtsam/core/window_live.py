@@ -435,7 +435,13 @@ class LiveWindowGraph:
         old = dots.key < n_old
         edge_of = np.where(old & ~(np.abs(np.nan_to_num(r, nan=np.inf)) <= wc.gate_m), -1, edge_of)
         rng_sigma = graph_dot_sigma(
-            dots.range_m, dots.sigma, dots.bias, edge_of, wc.dot_sigma_m, wc.dot_sigma_per_m, r
+            dots.range_m,
+            dots.sigma,
+            dots.bias if wc.profile_bias else None,
+            edge_of,
+            wc.dot_sigma_m,
+            wc.dot_sigma_per_m,
+            r,
         )
         ok = edge_of >= 0
         scale = wc.loss_scale_m * rng_sigma / wc.dot_sigma_m
