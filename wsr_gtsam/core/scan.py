@@ -406,12 +406,13 @@ def _face_of_cluster(
     but lies outward of it. The top's height is the median z of those points
     beyond (NaN without any): what far faces are told apart from their top by.
     """
-    # The points clearly below the top's flat run (a low face seen from near gets
-    # two or three rays and the wide top a dozen); without them the lowest third,
-    # not half: far away the face has few rays and the top many.
+    # The lowest third, not half: far away the face has few rays and the top many.
+    # Fewer points than that clearly below the top's flat run are the face alone
+    # (a low face seen from near gets two or three rays, its wide top a dozen).
     high = z >= float(np.max(z)) - margin
     below = np.flatnonzero(z < float(np.median(z[high])) - margin)
-    lowest = below if len(below) else np.argsort(z, kind="stable")[: max(1, len(z) // 3)]
+    third = max(1, len(z) // 3)
+    lowest = below if 0 < len(below) < third else np.argsort(z, kind="stable")[:third]
     y_face = float(np.median(lateral[lowest]))
     dev = np.abs(lateral - y_face)
     # Shrink the tolerance to the face's own spread (MAD): on clean data a top
@@ -714,8 +715,9 @@ def _face_of_cluster_seq(
     hi_cut = max(z) - margin
     z_cut = _median_seq([v for v in z if v >= hi_cut]) - margin
     lowest = [i for i in range(n) if z[i] < z_cut]
-    if not lowest:
-        lowest = sorted(range(n), key=z.__getitem__)[: max(1, n // 3)]
+    third = max(1, n // 3)
+    if not 0 < len(lowest) < third:
+        lowest = sorted(range(n), key=z.__getitem__)[:third]
     y_face = _median_seq([lateral[i] for i in lowest])
     dev = [abs(v - y_face) for v in lateral]
     near = sorted(d for d in dev if d <= tol)
