@@ -440,9 +440,12 @@ def test_frame_aware_refreshes_while_driving_use_the_joint_estimator(tmp_path: P
     # one request per 5 s of data; the first ones come before the frame is seen well enough
     asked = int(res.data_span_s // 5.0)
     assert asked - 1 <= res.window_refreshes + res.window_failures <= asked
-    assert res.window_refreshes >= 10 and res.window_seeds == 1
+    # the first window needs a closed outline from the first lap's dots: far rays at
+    # the frame top's height are not taken as face (they may lie a frame width
+    # outward), so on this 72 s lap it closes at 35 s
+    assert res.window_refreshes >= 7 and res.window_seeds == 1
     assert res.window_latency.n == res.window_refreshes
-    assert res.window_max_gap_s <= 5.0 + 0.1 and res.window_first_s <= 20.0
+    assert res.window_max_gap_s <= 5.0 + 0.1 and res.window_first_s <= 40.0
     last = res.live_window
     assert last is not None and last.mode == "warm" and last.iterations >= 1
     # the joint estimator, not a fit: the odometry calibration moved off identity
@@ -492,7 +495,7 @@ def test_window_refresh_thread_gives_the_in_loop_answer() -> None:
         for r in reader.records():
             est.add(r)
             t0 = r.stamp_ns if t0 is None else t0
-            if len(problems) < 2 and r.stamp_ns - t0 >= (30e9 if not problems else 40e9):
+            if len(problems) < 2 and r.stamp_ns - t0 >= (40e9 if not problems else 50e9):
                 problems.append(problem_from_estimator(est, tracker.faces, sensor))
             if len(problems) == 2:
                 break
