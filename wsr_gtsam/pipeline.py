@@ -11,29 +11,34 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import numpy.typing as npt
 
 from wsr_gtsam.config import Config, TopicsConfig
-from wsr_gtsam.core.estimate import Calibration, Estimate
+from wsr_gtsam.core.estimate import Calibration, Estimate, Loop
 from wsr_gtsam.core.estimator import Estimator
 from wsr_gtsam.core.frames import STAGES, FrameTracker, StageDots, stage_dots
-from wsr_gtsam.core.metrics import StageError, truth_error
+from wsr_gtsam.core.metrics import StageError, WindowShapeLike, truth_error
+from wsr_gtsam.core.scan import ExtractionStats
 from wsr_gtsam.core.shape import WindowShape, fit_window, fit_window_mc
-from wsr_gtsam.errors import EstimationError
+from wsr_gtsam.core.window import LoopMeasurement, WindowGraphResult, solve_for_estimator
+from wsr_gtsam.errors import ConfigError, EstimationError
+from wsr_gtsam.io.log import LogReader, LogSummary
+from wsr_gtsam.io.results import PlacedDots, ResultPaths, write_result_folder
 from wsr_gtsam.records import Mount, Record, TruePose, WindowTruth
+from wsr_gtsam.types import FloatArray, IntArray
 
 log = logging.getLogger(__name__)
 
-FloatArray = npt.NDArray[np.float64]
-IntArray = npt.NDArray[np.int64]
 Progress = Callable[[float], None]
 """Called with the fraction (0–1) of the log's time span consumed so far."""
+Stage = Callable[[str], None]
+"""Called with the name of each step as it starts (``window graph``, ``writing``, ...)."""
 
 
 @dataclass
@@ -60,10 +65,10 @@ class RunResult:
     truth_poses: tuple[IntArray, FloatArray] | None = None
     truth_error: dict[str, StageError] | None = None
     timings_s: dict[str, float] = field(default_factory=dict)
-    log_summary: Any = None  # wsr_gtsam.io.log.LogSummary when read from a file
-    extraction: Any = None  # wsr_gtsam.core.scan.ExtractionStats
-    window_graph: Any = None  # wsr_gtsam.core.window_graph.WindowGraphResult (default preset)
-    paths: Any = None  # wsr_gtsam.io.results.ResultPaths once written
+    log_summary: LogSummary | None = None  # when read from a file
+    extraction: ExtractionStats | None = None
+    window_graph: WindowGraphResult | None = None  # the default preset's frame-aware solve
+    paths: ResultPaths | None = None  # once written
     warnings: list[str] = field(default_factory=list)
 
     def shapes(self) -> dict[str, WindowShape | str | None]:
@@ -79,7 +84,7 @@ class RunResult:
         return {n: s.dots.xy for n, s in self.stages.items() if s.dots is not None}
 
 
-def calibration_of(window_graph: Any, config: Config) -> Calibration | None:
+def calibration_of(window_graph: WindowGraphResult | None, config: Config) -> Calibration | None:
     """The calibration a window-graph solve estimated, or None (paper preset, or no solve)."""
     if window_graph is None:
         return None
@@ -119,8 +124,6 @@ def mount_from(config: Config, logged: Mount | None) -> tuple[Mount, str]:
 
 def remap_topics(topics: TopicsConfig, remaps: Iterable[str]) -> TopicsConfig:
     """Apply ``NAME=TOPIC`` remaps (NAME a ``TopicsConfig`` field: ``odom=/wheel/odom``)."""
-    from wsr_gtsam.errors import ConfigError
-
     changes: dict[str, str] = {}
     names = {f.name for f in dataclasses.fields(TopicsConfig)}
     for item in remaps:
@@ -166,25 +169,31 @@ def solve_stages(
     config: Config,
     *,
     solver: str | None = None,
-) -> tuple[Estimate, dict[str, StageResult], Any, dict[str, float]]:
+    stage: Stage | None = None,
+) -> tuple[Estimate, dict[str, StageResult], WindowGraphResult | None, dict[str, float]]:
     """Final batch solve, frame dots of each stage, window fits (and the window graph)."""
+    step = stage or (lambda name: None)
     timings: dict[str, float] = {}
     t = time.perf_counter()
+    step("pose adjustment")
     estimate = est.finish(solver)
     timings["solve"] = time.perf_counter() - t
     window_graph = None
     if config.window.enabled:
-        from wsr_gtsam.core.window_graph import solve_for_estimator
-
         t = time.perf_counter()
+        step("window graph")
         window_graph = solve_for_estimator(est, tracker, estimate, config)
         estimate = dataclasses.replace(
-            estimate, optimized=window_graph.poses, covariances=window_graph.covariances
+            estimate,
+            optimized=window_graph.poses,
+            covariances=window_graph.covariances,
+            loops=mark_verified(estimate.loops, window_graph.loops),
         )
         estimate.stats.update({f"window_{k}": v for k, v in window_graph.stats.items()})
         timings["window_graph"] = time.perf_counter() - t
 
     t = time.perf_counter()
+    step("window fits")
     stages: dict[str, StageResult] = {}
     try:
         odo, ekf = est.odometry(), est.ekf_states()
@@ -201,7 +210,7 @@ def solve_stages(
         )
     except EstimationError as exc:
         problem = str(exc)
-        log.warning("%s", problem)
+        log.info("%s", problem)  # the result carries it: the caller shows it once
         stages = {s: StageResult(s, None, None, problem) for s in STAGES}
         timings["shape"] = time.perf_counter() - t
         return estimate, stages, window_graph, timings
@@ -218,10 +227,57 @@ def solve_stages(
                 shape = fit_window(sd.xy, config.shape, order=sd.dots.stamps_ns)
             stages[name] = StageResult(name, sd, shape)
         except EstimationError as exc:
-            log.warning("%s stage: no window: %s", name, exc)
+            log.info("%s stage: no window: %s", name, exc)  # shown once, by the caller
             stages[name] = StageResult(name, sd, None, str(exc))
+    same_start(stages)
     timings["shape"] = time.perf_counter() - t
     return estimate, stages, window_graph, timings
+
+
+def mark_verified(loops: Iterable[Loop], measured: Iterable[LoopMeasurement]) -> list[Loop]:
+    """The detector's loops, ``verified`` where the frame dots at their ends aligned.
+
+    ``measured`` are the window graph's loop measurements (objects with ``s`` and
+    ``e``): a loop whose two ends' dots did not align stays unverified.
+    """
+    ok = {(int(m.s), int(m.e)) for m in measured}
+    return [dataclasses.replace(lp, verified=(lp.s, lp.e) in ok) for lp in loops]
+
+
+def same_start(stages: dict[str, StageResult]) -> None:
+    """Start every stage's polygon at the corner nearest the optimised one's first corner.
+
+    A polygon fit may start its corner list at any edge; rolling the others to one
+    start makes their sides comparable column by column (the outline is unchanged).
+    """
+    ref_stage = stages.get("optimized")
+    ref = ref_stage.shape if ref_stage is not None else None
+    if ref is None or ref.kind != "polygon":
+        ref = next(
+            (s.shape for s in stages.values() if s.shape and s.shape.kind == "polygon"), None
+        )
+    if ref is None:
+        return
+    c0 = np.asarray(ref.corners, dtype=float)[0]
+    for st in stages.values():
+        sh = st.shape
+        if sh is None or sh.kind != "polygon" or sh is ref:
+            continue
+        k = int(np.argmin(np.linalg.norm(np.asarray(sh.corners, dtype=float) - c0, axis=1)))
+        if k == 0:
+            continue
+
+        def roll(a: FloatArray, k: int = k) -> FloatArray:
+            return np.roll(np.asarray(a), -k, axis=0)
+
+        st.shape = dataclasses.replace(
+            sh,
+            corners=roll(sh.corners),
+            sides_m=roll(sh.sides_m),
+            edge_rms_m=roll(sh.edge_rms_m),
+            sides_std_m=roll(sh.sides_std_m),
+            corners_std_m=roll(sh.corners_std_m),
+        )
 
 
 def optimize_log(
@@ -233,17 +289,22 @@ def optimize_log(
     rrd: str | Path | None = None,
     report: bool = True,
     progress: Progress | None = None,
+    stage: Stage | None = None,
 ) -> RunResult:
     """Re-optimise one log (``.mcap`` file or rosbag2 directory); write the result folder.
 
     ``solver`` overrides ``config.adjust.solver`` for the pose adjustment
-    (``isam2``, ``lm`` or ``plain``). Raises ``WsrError`` subclasses only.
+    (``isam2``, ``lm`` or ``plain``); with ``config.window.enabled`` that
+    adjustment only starts the window graph, which is solved by LM. ``stage``
+    is told the name of each step as it starts. Raises ``WsrError`` subclasses only.
     """
-    from wsr_gtsam.io.log import LogReader
-
+    step = stage or (lambda name: None)
     timings: dict[str, float] = {}
     t = time.perf_counter()
-    with LogReader(path, config.topics) as reader:
+    # the frame-aware estimator cannot run without scans: say so with the file and topic
+    require = ("odom", "scan") if config.window.enabled else ("odom",)
+    step("reading")
+    with LogReader(path, config.topics, require=require) as reader:
         summary = reader.summary()
         timings["index"] = time.perf_counter() - t
         mount, mount_source = mount_from(config, reader.mount)
@@ -253,7 +314,9 @@ def optimize_log(
         )
         window_truth = reader.window_truth
     timings["read_and_estimate"] = t_run
-    estimate, stages, window_graph, t_solve = solve_stages(est, tracker, config, solver=solver)
+    estimate, stages, window_graph, t_solve = solve_stages(
+        est, tracker, config, solver=solver, stage=step
+    )
     timings.update(t_solve)
     result = assemble_result(
         str(path),
@@ -272,6 +335,7 @@ def optimize_log(
     result.warnings = list(summary.warnings)
     if out_dir is not None:
         t = time.perf_counter()
+        step("writing")
         write_outputs(result, out_dir, rrd=rrd, report=report)
         timings["write"] = time.perf_counter() - t
     elif rrd is not None:
@@ -290,7 +354,7 @@ def assemble_result(
     window_truth: WindowTruth | None,
     truth: list[TruePose],
     tracker: FrameTracker,
-    window_graph: Any,
+    window_graph: WindowGraphResult | None,
     timings: dict[str, float],
 ) -> RunResult:
     """The RunResult of a finished run (batch or live), with its errors against any truth."""
@@ -334,42 +398,63 @@ def truth_errors(result: RunResult) -> dict[str, StageError]:
 
 def write_rrd(result: RunResult, rrd: str | Path) -> Path:
     """Save the run as a Rerun recording (``.rrd``)."""
+    # lazy: importing rerun-sdk takes about a second, which only runs writing a .rrd pay
     from wsr_gtsam.viz.rerun_sink import RerunSink
 
-    truth_corners = None if result.truth is None else np.array(result.truth.corners)
     with RerunSink("wsr", save_path=rrd) as sink:
-        sink.log_result(
-            result.estimate,
-            dots_by_stage=result.dots_xy(),
-            shapes_by_stage=result.shapes(),
-            truth_corners=truth_corners,
-            truth_poses=result.truth_poses,
-        )
+        log_run_result(sink, result)
     return Path(rrd)
 
 
-def write_report(result: RunResult, path: str | Path) -> Path:
-    """Render ``report.png`` (the paper's Figures 11–14) for a run."""
-    from wsr_gtsam.viz.report import render_report
+class ResultSink(Protocol):
+    """A sink that draws a whole result (``wsr_gtsam.viz.rerun_sink.RerunSink`` fits)."""
 
+    def log_result(
+        self,
+        estimate: Estimate,
+        *,
+        dots_by_stage: Mapping[str, npt.ArrayLike] | None = None,
+        shapes_by_stage: Mapping[str, WindowShapeLike | str | None] | None = None,
+        truth_corners: npt.ArrayLike | None = None,
+        truth_poses: tuple[npt.ArrayLike, npt.ArrayLike] | None = None,
+    ) -> None: ...
+
+
+def log_run_result(sink: ResultSink, result: RunResult) -> None:
+    """Draw a run's result on ``sink``: its stages, their dots and windows, loops, truth."""
     truth_corners = None if result.truth is None else np.array(result.truth.corners)
-    return render_report(
-        path,
+    sink.log_result(
         result.estimate,
         dots_by_stage=result.dots_xy(),
         shapes_by_stage=result.shapes(),
         truth_corners=truth_corners,
         truth_poses=result.truth_poses,
-        title=f"{Path(result.source).name} — preset {result.config.preset}",
     )
+
+
+def _report_args(result: RunResult) -> dict[str, Any]:
+    """The keyword arguments of ``viz.report.render_report`` for a run."""
+    return {
+        "dots_by_stage": result.dots_xy(),
+        "shapes_by_stage": result.shapes(),
+        "truth_corners": None if result.truth is None else np.array(result.truth.corners),
+        "truth_poses": result.truth_poses,
+        "title": f"{Path(result.source).name} — preset {result.config.preset}",
+    }
+
+
+def write_report(result: RunResult, path: str | Path) -> Path:
+    """Render ``report.png`` (the paper's Figures 11–14) for a run."""
+    # lazy: matplotlib takes about half a second to import, only for the report
+    from wsr_gtsam.viz.report import render_report
+
+    return render_report(path, result.estimate, **_report_args(result))
 
 
 def write_outputs(
     result: RunResult, out_dir: str | Path, *, rrd: str | Path | None = None, report: bool = True
-) -> Any:
-    """Write the result folder of DESIGN.md (and the ``.rrd`` when asked)."""
-    from wsr_gtsam.io.results import PlacedDots, write_result_folder
-
+) -> ResultPaths:
+    """Write the result folder (docs/design.md, Outputs), and the ``.rrd`` when asked."""
     extra: dict[str, Callable[[Path], object]] = {}
     if report:
         extra["report.png"] = lambda p: write_report(result, p)

@@ -16,20 +16,16 @@ The three stages of Figure 11 are the same code with different poses:
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 
+from wsr_gtsam.core.geometry import compose_points, to_local
 from wsr_gtsam.core.scan import FacePoints, face_bias, face_sigma
 from wsr_gtsam.errors import EstimationError, InputError
-
-FloatArray = npt.NDArray[np.float64]
-IntArray = npt.NDArray[np.int64]
-
-_MIN_PIN_DOTS = 10  # dots on each side of the comparison before the data may pin a bias
+from wsr_gtsam.types import FloatArray, IntArray
 
 
 @dataclass(frozen=True)
@@ -50,6 +46,20 @@ class FrameDots:
     def __len__(self) -> int:
         return len(self.keyframe)
 
+    @classmethod
+    def concatenate(cls, parts: Sequence[FrameDots]) -> FrameDots:
+        """The dots of ``parts`` in order (e.g. anchored scan by scan)."""
+        return FrameDots(
+            keyframe=np.concatenate([d.keyframe for d in parts]),
+            offset=np.concatenate([d.offset for d in parts]),
+            side=np.concatenate([d.side for d in parts]),
+            stamps_ns=np.concatenate([d.stamps_ns for d in parts]),
+            ray_index=np.concatenate([d.ray_index for d in parts]),
+            lateral_m=np.concatenate([d.lateral_m for d in parts]),
+            sigma_m=_concat_optional([d.sigma_m for d in parts], [len(d) for d in parts]),
+            bias_m=_concat_optional([d.bias_m for d in parts], [len(d) for d in parts], 0.0),
+        )
+
     def subset(self, mask: npt.NDArray[np.bool_] | IntArray) -> FrameDots:
         """The dots selected by a boolean mask or an index array."""
         return FrameDots(
@@ -62,6 +72,17 @@ class FrameDots:
             sigma_m=None if self.sigma_m is None else self.sigma_m[mask],
             bias_m=None if self.bias_m is None else self.bias_m[mask],
         )
+
+
+def _concat_optional(
+    parts: Sequence[FloatArray | None], sizes: Sequence[int], missing: float = np.nan
+) -> FloatArray | None:
+    """The parts' arrays in order, ``missing`` where a part carries none; None if none does."""
+    if all(p is None for p in parts):
+        return None
+    return np.concatenate(
+        [np.full(n, missing) if p is None else p for p, n in zip(parts, sizes, strict=True)]
+    )
 
 
 def _check_poses(
@@ -102,22 +123,6 @@ def interpolate_poses(
     out[:, 1] = np.interp(tq, t, ps[:, 1])
     out[:, 2] = np.angle(np.exp(1j * np.interp(tq, t, theta)))
     return out
-
-
-def compose_points(poses: FloatArray, local_xy: FloatArray) -> FloatArray:
-    """``pose ⊕ p`` row-wise: body-frame points (P, 2) → world (P, 2)."""
-    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
-    x = poses[:, 0] + c * local_xy[:, 0] - s * local_xy[:, 1]
-    y = poses[:, 1] + s * local_xy[:, 0] + c * local_xy[:, 1]
-    return np.stack([x, y], axis=1)
-
-
-def _to_local(poses: FloatArray, world_xy: FloatArray) -> FloatArray:
-    """``pose ⊖ p`` row-wise: world points (P, 2) → body frame (P, 2)."""
-    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
-    dx = world_xy[:, 0] - poses[:, 0]
-    dy = world_xy[:, 1] - poses[:, 1]
-    return np.stack([c * dx + s * dy, -s * dx + c * dy], axis=1)
 
 
 def anchor_dots(
@@ -168,7 +173,7 @@ def anchor_dots(
     world = compose_points(interpolate_poses(st, ps, stamps), xy_b)
     k = np.searchsorted(kst, stamps, side="right") - 1
     k = np.clip(k, 0, len(kst) - 1)  # rays before the first keyframe hang on keyframe 0
-    offset = _to_local(kps[k], world)
+    offset = to_local(kps[k], world)
     return FrameDots(
         keyframe=k.astype(np.int64),
         offset=offset,
@@ -213,65 +218,3 @@ def near_side_mask(frame_dots: FrameDots) -> npt.NDArray[np.bool_]:
             mean_lat[side] = np.where(cnt > 0, tot / np.maximum(cnt, 1), np.inf)
     near = np.where(mean_lat[1] <= mean_lat[-1], 1, -1)
     return np.asarray(frame_dots.side == near[frame_dots.keyframe], dtype=bool)
-
-
-def graph_dot_sigma(
-    range_m: FloatArray,
-    sigma_m: FloatArray | None,
-    bias_m: FloatArray | None,
-    edge_of: IntArray | None,
-    floor_m: float,
-    per_m: float,
-    residual_m: FloatArray | None = None,
-) -> FloatArray:
-    """σ (m) of each dot's residual to its edge in the window graph.
-
-    The dot's own σ (``sigma_m``: range noise along its ray, from the
-    extraction; where not known, ``hypot(floor_m, per_m·range_m)``) is
-    independent noise. A profile bias (``bias_m``: a far point on a bevelled top
-    edge or a bead) is not: it moves every such dot of an edge the same way,
-    whatever the number of dots. The ``n`` dots of one edge (``edge_of``) whose
-    bias bounds have one sign therefore share it as one correlated term: each
-    carries ``σ² + n·b²``, so together they pin that edge no better than one
-    dot with σ = b, however many there are (the exact information of ``n``
-    equal dots with a common error of σ_b is 1/(σ_b² + σ²/n)).
-
-    ``b`` is the bias bound, unless the data pin the bias: with the dots'
-    signed distances to their edges (``residual_m``), the group's median offset
-    from the same edge's unbiased (dense-face) dots, m ± s, measures it, and
-    ``b`` shrinks to ``hypot(m, 2 s)`` where that is smaller. Without
-    ``edge_of`` (no association yet) the bias enters once per dot.
-    """
-    base = np.asarray(np.hypot(floor_m, per_m * np.asarray(range_m, dtype=float)), dtype=float)
-    if sigma_m is not None:
-        own = np.asarray(sigma_m, dtype=float)
-        base = np.where(np.isfinite(own), own, base)
-    if bias_m is None:
-        return base
-    b = np.abs(np.asarray(bias_m, dtype=float))
-    sign = np.sign(np.asarray(bias_m, dtype=float))
-    if not np.any(b > 0.0):
-        return base
-    n = np.ones(len(b))
-    if edge_of is not None:
-        e = np.asarray(edge_of, dtype=np.int64)
-        r = None if residual_m is None else np.asarray(residual_m, dtype=float)
-        b = b.copy()
-        for j in np.unique(e[(e >= 0) & (b > 0.0)]):
-            ref = np.flatnonzero((e == j) & (b == 0.0))
-            for sg in (-1.0, 1.0):
-                grp = np.flatnonzero((e == j) & (sign == sg))
-                if len(grp) == 0:
-                    continue
-                n[grp] = len(grp)
-                if r is None or len(grp) < _MIN_PIN_DOTS or len(ref) < _MIN_PIN_DOTS:
-                    continue
-                rg, rr = r[grp], r[ref]
-                m = float(np.median(rg) - np.median(rr))
-                s = 1.4826 * math.hypot(
-                    float(np.median(np.abs(rg - np.median(rg)))) / math.sqrt(len(rg)),
-                    float(np.median(np.abs(rr - np.median(rr)))) / math.sqrt(len(rr)),
-                )
-                pinned = math.hypot(m, 2.0 * s)
-                b[grp] = np.minimum(b[grp], pinned)
-    return np.asarray(np.sqrt(base**2 + n * b**2), dtype=float)

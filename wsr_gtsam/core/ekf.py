@@ -43,9 +43,8 @@ Gyro-aided steps (beyond the paper; ``ekf.yaw_rate_source = "gyro"``, the
   ``still_tolerance_*`` (a few encoder ticks) of where it came to rest. A log
   starts at rest. The settling matters: after a zero command the wheels'
   velocity loop keeps the body turning by a few mrad/s for a few tenths of a
-  second, under one encoder tick per odometry interval; taken for stillness,
-  that wiggle went into the bias (≈ 1 mrad/s off after a few corners on the
-  simulator's ``paper`` runs, and the EKF stage lost to odometry).
+  second, under one encoder tick per odometry interval, which taken for
+  stillness would go into the bias.
 * Gyro bias: a scalar Kalman filter (prior ``gyro_bias_prior_sigma``, random
   walk ``gyro_bias_walk``) read at every *stop*, a stretch of zero command of
   at least ``stop_min_s``, settled or not (one reading per stop, or per
@@ -81,7 +80,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from wsr_gtsam.config import EkfConfig, as_array
+from wsr_gtsam.config.schema import EkfConfig, as_array
 from wsr_gtsam.core.model import jacobian_A, jacobian_B, unicycle_step, wrap
 from wsr_gtsam.errors import InputError
 
@@ -397,6 +396,7 @@ class Ekf:
         self._stop: _Stop | None = None  # the zero-command stretch being read for the bias
         self.stop_window_ns = round(c.stop_window_s * 1e9)
         self._warned_gyro = False
+        self._any_imu = False  # a gyro sample arrived at some point
 
     @property
     def x(self) -> FloatArray:
@@ -436,6 +436,7 @@ class Ekf:
             return  # not after the newest: nothing new to interpolate
         if self.t_ns is not None and stamp_ns < self.t_ns:
             self.stats.n_late_imu += 1
+        self._any_imu = True
         self._imu_t.append(int(stamp_ns))
         self._imu_w.append(float(yaw_rate))
 
@@ -471,7 +472,8 @@ class Ekf:
             if self.use_gyro:
                 self.stats.n_gyro_fallback += 1
                 if not self._warned_gyro:
-                    log.warning(
+                    # without any gyro sample the log reader says so once, for the whole log
+                    (log.warning if self._any_imu else log.info)(
                         "no gyro sample within %.3f s of odometry stamp %d ns: "
                         "EKF yaw rate from the command",
                         self.config.imu_timeout_s,

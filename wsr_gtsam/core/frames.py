@@ -16,9 +16,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import numpy.typing as npt
 
-from wsr_gtsam.config import ScanConfig
+from wsr_gtsam.config.schema import ScanConfig
 from wsr_gtsam.core.buffers import Rows
 from wsr_gtsam.core.dots import FrameDots, anchor_dots, place
 from wsr_gtsam.core.scan import (
@@ -36,9 +35,7 @@ from wsr_gtsam.core.scan import (
 )
 from wsr_gtsam.errors import EstimationError
 from wsr_gtsam.records import Mount, Scan
-
-FloatArray = npt.NDArray[np.float64]
-IntArray = npt.NDArray[np.int64]
+from wsr_gtsam.types import FloatArray, IntArray
 
 STAGES: tuple[str, ...] = ("measured", "ekf", "optimized")
 

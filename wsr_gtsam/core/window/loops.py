@@ -1,4 +1,4 @@
-"""Loops verified and measured by the window frame (issue 5, item 4).
+"""Loops verified and measured by the window frame.
 
 Algorithm 1 ends a loop where the robot comes back near its start and then
 assumes the offset ``r`` between the two poses. Here a loop candidate ``(s, e)``
@@ -21,20 +21,18 @@ from __future__ import annotations
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 from scipy.spatial import cKDTree
 
-from wsr_gtsam.config import Config
-from wsr_gtsam.core.model import wrap_angle as wrap
-from wsr_gtsam.core.window_graph import LoopMeasurement, WindowProblem
+from wsr_gtsam.config.schema import Config
+from wsr_gtsam.core.estimate import Loop
+from wsr_gtsam.core.geometry import compose_points, relative_pose, to_local, wrap_angle
+from wsr_gtsam.core.window.problem import LoopMeasurement, WindowProblem
 from wsr_gtsam.errors import EstimationError
+from wsr_gtsam.types import FloatArray
 
 log = logging.getLogger(__name__)
-
-FloatArray = npt.NDArray[np.float64]
 
 
 @dataclass(frozen=True)
@@ -48,18 +46,6 @@ class Alignment:
     n_pairs: int
     iterations: int
     converged: bool
-
-
-def _compose(T: FloatArray, p: FloatArray) -> FloatArray:
-    c, s = np.cos(T[2]), np.sin(T[2])
-    return np.stack([T[0] + c * p[:, 0] - s * p[:, 1], T[1] + s * p[:, 0] + c * p[:, 1]], axis=1)
-
-
-def _relative(a: FloatArray, b: FloatArray) -> FloatArray:
-    """Pose of b seen from a (``Pose2.between``)."""
-    c, s = np.cos(a[2]), np.sin(a[2])
-    d = b[:2] - a[:2]
-    return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], float(wrap(b[2] - a[2]))])
 
 
 def normals(points: FloatArray, radius_m: float = 0.03, min_neighbours: int = 4) -> FloatArray:
@@ -111,7 +97,7 @@ def align(
     reach_m = float(np.max(np.linalg.norm(mov, axis=1)))  # lever arm of a rotation step
     seen: set[int] = set()
     for it in range(1, iterations + 1):  # noqa: B007 (the count is reported)
-        m = _compose(T, mov)
+        m = compose_points(T, mov)
         dist, idx = tree.query(m)
         inl = dist < max_pair_m
         if inl.sum() < 5:
@@ -126,12 +112,12 @@ def align(
         J = np.column_stack([n[:, 0], n[:, 1], np.einsum("ij,ij->i", n, dm_dth)])
         Jw = J * (w / sigma_m**2)[:, None]
         dT = T - init
-        dT[2] = wrap(dT[2])
+        dT[2] = wrap_angle(dT[2])
         H = J.T @ Jw + P_inv
         g = Jw.T @ r + P_inv @ dT
         step = -np.linalg.solve(H, g)
         T = T + step
-        T[2] = float(wrap(T[2]))
+        T[2] = float(wrap_angle(T[2]))
         # converged when no dot moves by more than a small fraction of its noise;
         # nearest-neighbour pairs can also flip back and forth between two sets
         # (a 2-cycle of a few µm), which is converged for any use of the result
@@ -156,42 +142,39 @@ def local_cloud(problem: WindowProblem, k: int, radius_m: float) -> FloatArray:
     if not np.any(sel):
         return np.zeros((0, 2))
     world = dots.world(poses)[sel]
-    p = poses[k]
-    c, s = np.cos(p[2]), np.sin(p[2])
-    d = world - p[:2]
-    return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=1)
+    return to_local(poses[k], world)
 
 
 def measure_loop(problem: WindowProblem, s: int, e: int, config: Config) -> LoopMeasurement | None:
     """Measure candidate (s, e) by aligning its dots; None if they do not align."""
-    wc = config.window
+    wc, lc = config.window, config.loops
     poses = np.asarray(problem.key_poses, dtype=float)
-    ref = local_cloud(problem, s, wc.loop_radius_m)
-    mov = local_cloud(problem, e, wc.loop_radius_m)
-    init = _relative(poses[s], poses[e])
+    ref = local_cloud(problem, s, lc.frame_radius_m)
+    mov = local_cloud(problem, e, lc.frame_radius_m)
+    init = relative_pose(poses[s], poses[e])
     # the EKF's relative pose after a whole loop is only as good as its drift
     path = float(np.sum(np.linalg.norm(np.diff(poses[s : e + 1, :2], axis=0), axis=1)))
-    sig_xy = 0.02 + wc.loop_drift_per_m * path
-    sig_th = 0.02 + wc.loop_drift_per_m * path
+    sig_xy = 0.02 + lc.frame_drift_per_m * path
+    sig_th = 0.02 + lc.frame_drift_per_m * path
     prior = np.diag([sig_xy**2, sig_xy**2, sig_th**2])
     try:
         a = align(ref, mov, init, sigma_m=wc.dot_sigma_m, prior_cov=prior)
     except EstimationError as exc:
         log.info("loop (%d, %d) rejected: %s", s, e, exc)
         return None
-    if a.rms_m > wc.loop_max_rms_m or a.inlier_fraction < wc.loop_min_inliers:
+    if a.rms_m > lc.frame_max_rms_m or a.inlier_fraction < lc.frame_min_inliers:
         log.info(
             "loop (%d, %d) rejected: rms %.4f m, %.0f %% paired",
             s, e, a.rms_m, 100 * a.inlier_fraction,
         )  # fmt: skip
         return None
     # dots within one cloud share the local pose errors: inflate the pure-noise covariance
-    cov = a.covariance * wc.loop_cov_inflation + np.diag([1e-6, 1e-6, 1e-6])
+    cov = a.covariance * lc.frame_cov_inflation + np.diag([1e-6, 1e-6, 1e-6])
     return LoopMeasurement(s, e, (float(a.pose[0]), float(a.pose[1]), float(a.pose[2])), cov)
 
 
 def measure_loops(
-    problem: WindowProblem, loops: Sequence[Any], config: Config
+    problem: WindowProblem, loops: Sequence[Loop], config: Config
 ) -> list[LoopMeasurement]:
     """Measure the detector's loops (objects with ``s``, ``e``); find loops if it found none."""
     cands = [(int(lp.s), int(lp.e)) for lp in loops]
@@ -210,10 +193,10 @@ def find_loop_candidates(problem: WindowProblem, config: Config) -> list[tuple[i
 
     Like Algorithm 1 (after ``d_thr``, the first local minimum of the distance to
     ``x_s``, then the next loop starts), but the threshold is
-    ``loop_gate_m + loop_drift_per_m·path`` on ``√V`` (W of §6.2 scaled to
+    ``frame_gate_m + frame_drift_per_m·path`` on ``√V`` (W of §6.2 scaled to
     metres), so a single big lap with a large drift still closes.
     """
-    wc, lc = config.window, config.loops
+    lc = config.loops
     poses = np.asarray(problem.key_poses, dtype=float)
     step = np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1)
     cum = np.concatenate([[0.0], np.cumsum(step)])
@@ -225,8 +208,8 @@ def find_loop_candidates(problem: WindowProblem, config: Config) -> list[tuple[i
         if path > max(lc.d_thr, 1.0):
             # V of eq. 15 with the paper's W ratio (3, 3, 0.5), as a distance in m
             d = poses[t - 2 : t + 1] - poses[s]
-            V = np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2 + wrap(d[:, 2]) ** 2 / 6.0)
-            gate = wc.loop_gate_m + wc.loop_drift_per_m * path
+            V = np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2 + wrap_angle(d[:, 2]) ** 2 / 6.0)
+            gate = lc.frame_gate_m + lc.frame_drift_per_m * path
             if V[1] < V[0] and V[1] < V[2] and V[1] < gate:
                 out.append((s, t - 1))
                 s = t
