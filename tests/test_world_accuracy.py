@@ -111,8 +111,8 @@ def test_dark_gasket_world_within_bounds() -> None:
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
-    reason="blind standoff: returns from the frame's top are taken as the far face, "
-    "biased outward, with a σ that does not cover it",
+    reason="blind standoff: the far faces, a few rays under the frame's top, still leave "
+    "a side beyond the bound, with a σ that does not cover it",
 )
 def test_blind_standoff_world_within_bounds() -> None:
     _check(BLIND)
