@@ -125,5 +125,14 @@ def test_dots_anchored_scan_by_scan_concatenate_to_the_dots_anchored_at_once() -
     ]
     whole = anchor_dots(faces, src_t, src, src_t)
     parts = FrameDots.concatenate([anchor_dots([f], src_t, src, src_t) for f in faces])
-    for name in ("keyframe", "offset", "side", "stamps_ns", "ray_index", "lateral_m"):
+    for name in (
+        "keyframe",
+        "offset",
+        "side",
+        "stamps_ns",
+        "ray_index",
+        "lateral_m",
+        "sigma_m",
+        "bias_m",
+    ):
         np.testing.assert_array_equal(getattr(parts, name), getattr(whole, name))

@@ -158,6 +158,22 @@ class ScanConfig:
     # top (by sparse_top_margin_m), trimmed symmetrically about their median.
     sparse_face_points: int = 8
     sparse_top_margin_m: float = 0.004
+    # --- each dot's σ from its ray (core/scan.py, docs/design.md "Frame dots")
+    # Range noise of the scanner along the ray: σ_r = hypot(range_sigma_m,
+    # range_sigma_per_m·r), projected on the lateral direction. The A2M8's datasheet
+    # gives ≤ 1 % of the range; the graph's tuned 5 mm + 0.5 % is kept as the default.
+    range_sigma_m: float = 0.005
+    range_sigma_per_m: float = 0.005
+    # A far face's point this close below the frame's top may lie on a bevelled or
+    # rounded top edge, outward of the face by up to (top_edge_m − depth): shop
+    # profiles have 1–3 mm radii, chamfers up to ~1 cm.
+    top_edge_m: float = 0.01
+    # A far face's point this low may lie on a gasket or sealant bead in the glass
+    # corner, inward of the face by up to this much (glazing beads: 5–10 mm).
+    bead_height_m: float = 0.008
+    # The widest frame top (façade profiles: 20–60 mm): a far ray landing on the
+    # top lies outward of the face by up to this much, so it is never taken as face.
+    top_width_max_m: float = 0.06
 
 
 @dataclass(frozen=True)
@@ -188,7 +204,8 @@ class WindowGraphConfig:
     calibrate_odometry: bool = False
     use_imu: bool = False
     dot_sigma_m: float = 0.005
-    # σ of a dot = hypot(dot_sigma_m, dot_sigma_per_m·range) (core/window/assemble.py); its
+    # σ of a dot = its own from its ray (scan.range_sigma_*), hypot(dot_sigma_m,
+    # dot_sigma_per_m·range) where it has none (core/window/assemble.py, dot_sigmas); its
     # Cauchy loss scale is shape.loss_scale_m at dot_sigma_m; the gyro bias prior and walk
     # are the EKF's (ekf.gyro_bias_prior_sigma, ekf.gyro_bias_walk)
     dot_sigma_per_m: float = 0.005  # range-proportional part (RPLIDAR: ~0.5–1 % of range)
@@ -228,6 +245,11 @@ class WindowGraphConfig:
     stage_m: float = 2.0  # batch solve over growing prefixes of this much path, doubling
     stage_max_step_m: float = 1.5  # ... adding at most this much path per stage
     systematic_sigma_m: float = 0.001  # floor (quadrature) on reported side/corner σ
+    # Adds the far dots' profile-bias bounds (scan.top_edge_m, scan.bead_height_m: a
+    # point on a bevelled top edge or a bead) to their σ as one shared term per edge and
+    # sign, shrunk where the edge's dense-face dots pin it (assemble.graph_dot_sigma).
+    # Off (the default): each dot carries its own σ alone.
+    profile_bias: bool = False
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,7 @@ import numpy as np
 import numpy.typing as npt
 
 from wsr_gtsam.core.geometry import compose_points, to_local
-from wsr_gtsam.core.scan import FacePoints
+from wsr_gtsam.core.scan import FacePoints, face_bias, face_sigma
 from wsr_gtsam.errors import EstimationError, InputError
 from wsr_gtsam.types import FloatArray, IntArray
 
@@ -38,6 +38,10 @@ class FrameDots:
     stamps_ns: IntArray  # (P,) instant of the ray
     ray_index: IntArray  # (P,) index of the ray in its scan
     lateral_m: FloatArray  # (P,) |y| of the face in base_link: range across the scan plane
+    # (P,) lateral σ from the dot's own ray (m; NaN: not known) and its signed
+    # profile-bias bound (m, + outward; ``core.scan.FacePoints``); None: not carried
+    sigma_m: FloatArray | None = None
+    bias_m: FloatArray | None = None
 
     def __len__(self) -> int:
         return len(self.keyframe)
@@ -52,6 +56,8 @@ class FrameDots:
             stamps_ns=np.concatenate([d.stamps_ns for d in parts]),
             ray_index=np.concatenate([d.ray_index for d in parts]),
             lateral_m=np.concatenate([d.lateral_m for d in parts]),
+            sigma_m=_concat_optional([d.sigma_m for d in parts], [len(d) for d in parts]),
+            bias_m=_concat_optional([d.bias_m for d in parts], [len(d) for d in parts], 0.0),
         )
 
     def subset(self, mask: npt.NDArray[np.bool_] | IntArray) -> FrameDots:
@@ -63,7 +69,20 @@ class FrameDots:
             stamps_ns=self.stamps_ns[mask],
             ray_index=self.ray_index[mask],
             lateral_m=self.lateral_m[mask],
+            sigma_m=None if self.sigma_m is None else self.sigma_m[mask],
+            bias_m=None if self.bias_m is None else self.bias_m[mask],
         )
+
+
+def _concat_optional(
+    parts: Sequence[FloatArray | None], sizes: Sequence[int], missing: float = np.nan
+) -> FloatArray | None:
+    """The parts' arrays in order, ``missing`` where a part carries none; None if none does."""
+    if all(p is None for p in parts):
+        return None
+    return np.concatenate(
+        [np.full(n, missing) if p is None else p for p, n in zip(parts, sizes, strict=True)]
+    )
 
 
 def _check_poses(
@@ -140,13 +159,17 @@ def anchor_dots(
     stamps = np.concatenate([f.stamps_ns for f in faces])
     rays = np.concatenate([f.ray_index for f in faces])
     lateral = np.abs(np.concatenate([f.y for f in faces]))
+    sigma = np.concatenate([face_sigma(f) for f in faces])
+    bias = np.concatenate([face_bias(f) for f in faces])
     inside = (stamps >= st[0]) & (stamps <= st[-1])
     if not np.any(inside):
         raise EstimationError(
             f"no frame dots: all {len(stamps)} face points lie outside the poses' time span "
             f"[{st[0]}, {st[-1]}] ns"
         )
-    xy_b, side, stamps, rays, lateral = (a[inside] for a in (xy_b, side, stamps, rays, lateral))
+    xy_b, side, stamps, rays, lateral, sigma, bias = (
+        a[inside] for a in (xy_b, side, stamps, rays, lateral, sigma, bias)
+    )
     world = compose_points(interpolate_poses(st, ps, stamps), xy_b)
     k = np.searchsorted(kst, stamps, side="right") - 1
     k = np.clip(k, 0, len(kst) - 1)  # rays before the first keyframe hang on keyframe 0
@@ -158,6 +181,8 @@ def anchor_dots(
         stamps_ns=stamps,
         ray_index=rays.astype(np.int64),
         lateral_m=lateral,
+        sigma_m=sigma,
+        bias_m=bias,
     )
 
 

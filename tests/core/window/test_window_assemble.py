@@ -12,6 +12,7 @@ from wsr_gtsam.config import default_config
 from wsr_gtsam.core.window import LiveWindowGraph
 from wsr_gtsam.core.window import assemble as wa
 from wsr_gtsam.core.window import batch as wb
+from wsr_gtsam.core.window.problem import AnchoredDots
 
 
 def test_associate_respects_facing_and_gate() -> None:
@@ -44,7 +45,7 @@ def test_a_live_refresh_over_all_keyframes_builds_the_batch_graph(grouped: bool)
     # the batch's own assembly, started at the window the live graph was seeded with
     run, _, _ = wb.prepare_batch(problem, cfg, seed.shape.kind, seed.shape.corners)
     base, odometry = run.stage_factors(n)
-    batch_graph = run.round_graph(base, odometry, warm.edge_of, warm.weights, n)
+    batch_graph = run.round_graph(base, odometry, warm.edge_of, warm.weights, warm.sigma, n)
 
     assert live_graph.size() == batch_graph.size() > n // cfg.window.factor_block_keyframes
     values = warm.values
@@ -55,3 +56,66 @@ def test_a_live_refresh_over_all_keyframes_builds_the_batch_graph(grouped: bool)
         assert fb.error(values) == pytest.approx(fl.error(values), rel=1e-12, abs=1e-12)
     assert batch_graph.error(values) == pytest.approx(live_graph.error(values), rel=1e-12)
     assert batch_graph.error(values) > 0
+
+
+def test_graph_sigma_is_the_dots_own_where_known() -> None:
+    r = np.array([0.3, 2.0, 2.0])
+    sig = wa.graph_dot_sigma(r, np.array([0.004, np.nan, 0.01]), None, None, 0.005, 0.005)
+    np.testing.assert_allclose(sig, [0.004, np.hypot(0.005, 0.01), 0.01])
+
+
+@pytest.mark.parametrize("n", [10, 100, 1000])
+def test_a_shared_profile_bias_pins_an_edge_no_better_than_one_dot(n: int) -> None:
+    """n far dots of one edge with a bias bound b: together the information of σ ≈ b."""
+    b = 0.008
+    r = np.full(n, 2.0)
+    sig = wa.graph_dot_sigma(
+        r, np.full(n, 0.003), np.full(n, -b), np.zeros(n, np.int64), 0.005, 0.005
+    )
+    info = float(np.sum(1.0 / sig**2))
+    assert info == pytest.approx(1.0 / (b**2 + 0.003**2 / n)) and info < 1.0 / b**2
+    # ... but each independently when not associated (no edge known yet)
+    alone = wa.graph_dot_sigma(r, np.full(n, 0.003), np.full(n, -b), None, 0.005, 0.005)
+    np.testing.assert_allclose(alone, np.hypot(0.003, b))
+
+
+def test_a_profile_bias_the_data_pin_shrinks() -> None:
+    """The biased dots agree with the same edge's dense-face dots: the bias is measured small."""
+    rng = np.random.default_rng(0)
+    n = 400
+    edge = np.zeros(2 * n, np.int64)
+    bias = np.concatenate([np.zeros(n), np.full(n, 0.01)])
+    res = rng.normal(0.0, 0.003, 2 * n)
+    kw = dict(sigma_m=np.full(2 * n, 0.003), bias_m=bias, edge_of=edge, floor_m=0.005, per_m=0.0)
+    pinned = wa.graph_dot_sigma(np.ones(2 * n), residual_m=res, **kw)  # type: ignore[arg-type]
+    bound = wa.graph_dot_sigma(np.ones(2 * n), **kw)  # type: ignore[arg-type]
+    info_pinned = float(np.sum(1.0 / pinned[n:] ** 2))
+    assert info_pinned > 10.0 * float(np.sum(1.0 / bound[n:] ** 2))
+    # an offset the data show (5 mm outward) is kept as the shared term
+    off = res + np.concatenate([np.zeros(n), np.full(n, 0.005)])
+    shown = wa.graph_dot_sigma(np.ones(2 * n), residual_m=off, **kw)  # type: ignore[arg-type]
+    assert 1.0 / float(np.sum(1.0 / shown[n:] ** 2)) >= 0.004**2
+    np.testing.assert_array_equal(pinned[:n], np.full(n, 0.003))
+
+
+def test_the_profile_bias_enters_a_dots_sigma_only_when_switched_on() -> None:
+    """``window.profile_bias`` off: each dot's own σ; on: plus the edge's shared bias term."""
+    n = 20
+    dots = AnchoredDots(
+        key=np.zeros(n, np.int64),
+        offset=np.column_stack([np.zeros(n), np.full(n, 2.0)]),
+        origin=np.zeros((n, 2)),
+        side=np.ones(n, np.int8),
+        stamps_ns=np.arange(n, dtype=np.int64),
+        sigma=np.full(n, 0.003),
+        bias=np.full(n, 0.008),
+    )
+    cfg = default_config()
+    assert not cfg.window.profile_bias
+    edge = np.zeros(n, np.int64)
+    np.testing.assert_allclose(wa.dot_sigmas(dots, cfg, edge), 0.003)
+    on = dataclasses.replace(cfg, window=dataclasses.replace(cfg.window, profile_bias=True))
+    np.testing.assert_allclose(wa.dot_sigmas(dots, on, edge), np.sqrt(0.003**2 + n * 0.008**2))
+    np.testing.assert_allclose(
+        wa.dot_sigmas(dots.select(np.arange(n) < 5), on), np.hypot(0.003, 0.008)
+    )

@@ -11,6 +11,7 @@ writes one of them itself.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -49,13 +50,96 @@ from wsr_gtsam.core.window.problem import (
 )
 from wsr_gtsam.types import BoolArray, FloatArray, IntArray
 
+_MIN_PIN_DOTS = 10  # dots on each side of the comparison before the data may pin a bias
+
 # --------------------------------------------------------------------------- rules
 
 
-def dot_sigmas(dots: AnchoredDots, config: Config) -> FloatArray:
-    """σ of each dot's distance to its edge (m): a floor and a part growing with the range."""
+def dot_sigmas(
+    dots: AnchoredDots,
+    config: Config,
+    edge_of: IntArray | None = None,
+    residual: FloatArray | None = None,
+) -> FloatArray:
+    """σ of each dot's distance to its edge (m) at the association ``edge_of``.
+
+    The dot's own σ from its ray where the extraction gave one, else a floor
+    and a part growing with the range; with ``window.profile_bias`` the far
+    dots' profile-bias bounds enter as one shared term per edge
+    (``graph_dot_sigma``), pinned by the signed ``residual`` (m) where it can.
+    """
     wc = config.window
-    return np.asarray(np.hypot(wc.dot_sigma_m, wc.dot_sigma_per_m * dots.range_m), dtype=float)
+    return graph_dot_sigma(
+        dots.range_m,
+        dots.sigma,
+        dots.bias if wc.profile_bias else None,
+        edge_of,
+        wc.dot_sigma_m,
+        wc.dot_sigma_per_m,
+        residual,
+    )
+
+
+def graph_dot_sigma(
+    range_m: FloatArray,
+    sigma_m: FloatArray | None,
+    bias_m: FloatArray | None,
+    edge_of: IntArray | None,
+    floor_m: float,
+    per_m: float,
+    residual_m: FloatArray | None = None,
+) -> FloatArray:
+    """σ (m) of each dot's residual to its edge in the window graph.
+
+    The dot's own σ (``sigma_m``: range noise along its ray, from the
+    extraction; where not known, ``hypot(floor_m, per_m·range_m)``) is
+    independent noise. A profile bias (``bias_m``: a far point on a bevelled top
+    edge or a bead) is not: it moves every such dot of an edge the same way,
+    whatever the number of dots. The ``n`` dots of one edge (``edge_of``) whose
+    bias bounds have one sign therefore share it as one correlated term: each
+    carries ``σ² + n·b²``, so together they pin that edge no better than one
+    dot with σ = b, however many there are (the exact information of ``n``
+    equal dots with a common error of σ_b is 1/(σ_b² + σ²/n)).
+
+    ``b`` is the bias bound, unless the data pin the bias: with the dots'
+    signed distances to their edges (``residual_m``), the group's median offset
+    from the same edge's unbiased (dense-face) dots, m ± s, measures it, and
+    ``b`` shrinks to ``hypot(m, 2 s)`` where that is smaller. Without
+    ``edge_of`` (no association yet) the bias enters once per dot.
+    """
+    base = np.asarray(np.hypot(floor_m, per_m * np.asarray(range_m, dtype=float)), dtype=float)
+    if sigma_m is not None:
+        own = np.asarray(sigma_m, dtype=float)
+        base = np.where(np.isfinite(own), own, base)
+    if bias_m is None:
+        return base
+    b = np.abs(np.asarray(bias_m, dtype=float))
+    sign = np.sign(np.asarray(bias_m, dtype=float))
+    if not np.any(b > 0.0):
+        return base
+    n = np.ones(len(b))
+    if edge_of is not None:
+        e = np.asarray(edge_of, dtype=np.int64)
+        r = None if residual_m is None else np.asarray(residual_m, dtype=float)
+        b = b.copy()
+        for j in np.unique(e[(e >= 0) & (b > 0.0)]):
+            ref = np.flatnonzero((e == j) & (b == 0.0))
+            for sg in (-1.0, 1.0):
+                grp = np.flatnonzero((e == j) & (sign == sg))
+                if len(grp) == 0:
+                    continue
+                n[grp] = len(grp)
+                if r is None or len(grp) < _MIN_PIN_DOTS or len(ref) < _MIN_PIN_DOTS:
+                    continue
+                rg, rr = r[grp], r[ref]
+                m = float(np.median(rg) - np.median(rr))
+                s = 1.4826 * math.hypot(
+                    float(np.median(np.abs(rg - np.median(rg)))) / math.sqrt(len(rg)),
+                    float(np.median(np.abs(rr - np.median(rr)))) / math.sqrt(len(rr)),
+                )
+                pinned = math.hypot(m, 2.0 * s)
+                b[grp] = np.minimum(b[grp], pinned)
+    return np.asarray(np.sqrt(base**2 + n * b**2), dtype=float)
 
 
 def irls_weights(

@@ -120,7 +120,6 @@ class BatchSolve:
     gyro: GyroData | None
     model: WindowModel
     window_prior: gtsam.NonlinearFactorGraph  # weak prior at the initial window
-    sigma: FloatArray  # (D,) σ of each dot (m)
     grouped: bool
 
     def stage_factors(self, n: int) -> tuple[gtsam.NonlinearFactorGraph, list[OdometryTerm]]:
@@ -135,12 +134,16 @@ class BatchSolve:
         odometry: list[OdometryTerm],
         edge_of: IntArray,
         weights: FloatArray,
+        sigma: FloatArray,
         n: int,
     ) -> gtsam.NonlinearFactorGraph:
-        """One round's graph over keyframes < n at the association ``edge_of`` / ``weights``."""
+        """One round's graph over keyframes < n at the association ``edge_of`` / ``weights``.
+
+        ``sigma``: each dot's σ (m) at that association (``assemble.dot_sigmas``).
+        """
         return build_graph(
             base, self.window_prior, self.config, self.model, self.problem.dots, edge_of,
-            weights, self.sigma, odometry, n,
+            weights, sigma, odometry, n,
         )  # fmt: skip
 
 
@@ -216,8 +219,7 @@ def prepare_batch(
     biases = [gyro.initial_bias] if gyro is not None else []
     insert_globals(values, config, np.array([1.0, 1.0, 0.0]), 0.0, np.zeros(3), 1.0, biases)
     run = BatchSolve(
-        problem, config, edges, gyro, model, prior, dot_sigmas(dots, config),
-        grouped_factors(config),
+        problem, config, edges, gyro, model, prior, grouped_factors(config)
     )  # fmt: skip
     return run, values, poses0.copy()
 
@@ -246,8 +248,8 @@ def _solve_stage(
         frac = rnd / max(n_rounds - 1, 1)
         g_lo = min(wc.gate_m, wc.initial_gate_m)
         gate = wc.initial_gate_m * (g_lo / max(wc.initial_gate_m, 1e-9)) ** frac
-        edge_of, weights = _associate_stage(run, values, poses_all, n, gate, in_stage)
-        graph = run.round_graph(base, odo_terms, edge_of, weights, n)
+        edge_of, weights, sigma = _associate_stage(run, values, poses_all, n, gate, in_stage)
+        graph = run.round_graph(base, odo_terms, edge_of, weights, sigma, n)
         opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
         values = opt.optimize()
         iterations += opt.iterations()
@@ -270,8 +272,8 @@ def _associate_stage(
     n: int,
     gate: float,
     in_stage: BoolArray,
-) -> tuple[IntArray, FloatArray]:
-    """Edge and IRLS weight of every dot of keyframes < n, placed by the current values."""
+) -> tuple[IntArray, FloatArray, FloatArray]:
+    """Edge, IRLS weight and σ (m) of every dot of keyframes < n, placed by the current values."""
     dots = run.problem.dots
     full = poses_all.copy()
     full[:n] = poses_of(values, n)
@@ -279,7 +281,8 @@ def _associate_stage(
     orig = compose_points(full[dots.key], dots.origin)
     edge_of, r = associate(xy, orig, run.model.corners(values), gate)
     edge_of = np.where(in_stage, edge_of, -1)
-    return edge_of, irls_weights(r, edge_of >= 0, run.sigma, run.config)
+    sigma = dot_sigmas(dots, run.config, edge_of, r)
+    return edge_of, irls_weights(r, edge_of >= 0, sigma, run.config), sigma
 
 
 def _result(

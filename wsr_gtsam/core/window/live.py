@@ -100,6 +100,7 @@ class _Warm:
     gyro: GyroData | None
     edge_of: IntArray  # (D,) edge of each dot, −1: none
     weights: FloatArray  # (D,) IRLS weights (all keyframes)
+    sigma: FloatArray  # (D,) σ of each dot at this association (m)
     n_old: int  # keyframes of the previous solution
 
 
@@ -354,7 +355,6 @@ class LiveWindowGraph:
         extend_keyframes(values, poses, edges, gyro, n_old, N)
 
         dots = problem.dots
-        sigma = dot_sigmas(dots, config)
         xy = dots.world(poses, mount_lateral_of(values), mount_rotation_of(values))
         orig = compose_points(poses[dots.key], dots.origin)
         # the old keyframes sit near the answer already: the batch's final gate;
@@ -362,6 +362,7 @@ class LiveWindowGraph:
         edge_of, r = associate(xy, orig, model.corners(values), max(wc.initial_gate_m, wc.gate_m))
         old = dots.key < n_old
         edge_of = np.where(old & ~(np.abs(np.nan_to_num(r, nan=np.inf)) <= wc.gate_m), -1, edge_of)
+        sigma = dot_sigmas(dots, config, edge_of, r)
         weights = irls_weights(r, edge_of >= 0, sigma, config)
         # only the dots of active keyframes enter the graph; the others are in the summary
         active_w = np.where(dots.key >= k0, weights, 0.0)
@@ -375,7 +376,7 @@ class LiveWindowGraph:
             base, self._prior, config, model, dots, edge_of, active_w, sigma, odo_terms, N,
             k0=k0, summary=self._summary,
         )  # fmt: skip
-        return graph, _Warm(values, fixed, gyro, edge_of, weights, n_old)
+        return graph, _Warm(values, fixed, gyro, edge_of, weights, sigma, n_old)
 
     def _warm(self, problem: WindowProblem, t0: float) -> LiveWindowEstimate:
         assert self._model is not None

@@ -48,6 +48,10 @@ class AnchoredDots:
     # laser height above the dot (m, base_link z; D,): sets how far a roll or
     # pitch of the bracket moves the dot
     drop: FloatArray | None = None
+    # lateral σ from each dot's own ray and its signed profile-bias bound (m;
+    # core.scan.FacePoints): read by assemble.dot_sigmas; None: not carried
+    sigma: FloatArray | None = None
+    bias: FloatArray | None = None
 
     def __len__(self) -> int:
         return len(self.key)
@@ -109,6 +113,8 @@ class AnchoredDots:
             self.key[mask], self.offset[mask], self.origin[mask], self.side[mask],
             self.stamps_ns[mask], self.lateral_dir[mask],
             None if self.drop is None else self.drop[mask],
+            None if self.sigma is None else self.sigma[mask],
+            None if self.bias is None else self.bias[mask],
         )  # fmt: skip
 
 
@@ -122,6 +128,8 @@ def anchor_ray_dots(
     key_stamps_ns: npt.ArrayLike,
     *,
     drop_m: npt.ArrayLike | None = None,
+    sigma_m: npt.ArrayLike | None = None,
+    bias_m: npt.ArrayLike | None = None,
 ) -> AnchoredDots:
     """Tie base_link face dots, with their rays, to keyframes through a full-rate trajectory.
 
@@ -173,6 +181,8 @@ def anchor_ray_dots(
         stamps_ns=ts,
         lateral=np.stack([-s, c], axis=1),
         drop=drop,
+        sigma=None if sigma_m is None else np.asarray(sigma_m, dtype=float).ravel(),
+        bias=None if bias_m is None else np.asarray(bias_m, dtype=float).ravel(),
     )
 
 
@@ -399,6 +409,8 @@ def problem_from_estimator(
     dots = anchor_ray_dots(
         st[inside], fa.xyz[inside, :2], fa.side[inside], sensor_base_xy, ekf.stamps_ns, ekf.poses,
         key_stamps, drop_m=drop,
+        sigma_m=None if fa.sigma_m is None else fa.sigma_m[inside],
+        bias_m=None if fa.bias_m is None else fa.bias_m[inside],
     )  # fmt: skip
     imu_t, imu_w = estimator.imu_samples()
     has_imu = len(imu_t) >= 2
