@@ -125,7 +125,7 @@ def test_both_sides_and_a_lone_noise_point_is_skipped() -> None:
 
 
 def test_sparse_far_face_is_chosen_by_height_not_by_lateral() -> None:
-    """A far face's few noisy rays: the mean is kept, not the inward-most (issue 5 bias)."""
+    """A far face's few noisy rays: the mean is kept, not the inward-most (no bias)."""
     far = 1.0
     # ±25 mm of range noise: wider than cluster_gap_m, within the range-grown gap
     face = [[0, far - 0.025, 0.006], [0, far + 0.025, 0.014], [0, far, 0.022]]

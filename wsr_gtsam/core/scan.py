@@ -1,4 +1,4 @@
-"""Vertical scans → frame-face points in base_link (DESIGN.md "Frames and units").
+"""Vertical scans → frame-face points in base_link (docs/design.md, "Frame dots").
 
 A scan's valid rays are moved from the ``laser`` frame into ``base_link`` in 3D
 through the :class:`~wsr_gtsam.records.Mount`; ray ``i`` carries its own instant
