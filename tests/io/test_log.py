@@ -395,18 +395,25 @@ def test_atomic_writer_leaves_nothing_half_written(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("compression", ["none", "zstd"])
-def test_corrupt_chunk_is_a_one_line_error(tmp_path: Path, compression: str) -> None:
-    p = write_log(tmp_path / "ok.mcap", make_records(30), chunk_size=3000, compression=compression)
+def test_corrupt_chunk_is_skipped_with_a_warning(tmp_path: Path, compression: str) -> None:
+    """A chunk failing its CRC is skipped: the others are used, the loss is counted exactly."""
+    recs = make_records(30)
+    p = write_log(tmp_path / "ok.mcap", recs, chunk_size=3000, compression=compression)
     data = bytearray(p.read_bytes())
-    ends = _chunk_ends(p)
-    pos = (ends[1] + ends[2]) // 2  # inside the third chunk's payload
-    data[pos] ^= 0xFF
+    spans = _chunk_spans(p)
+    a, b = spans[2]
+    data[(a + b) // 2] ^= 0xFF  # inside the third chunk's payload
     q = tmp_path / "bad.mcap"
     q.write_bytes(bytes(data))
-    with pytest.raises(LogError) as e:
-        LogReader(q)
-    msg = str(e.value)
-    assert "bad.mcap" in msg and "corrupt" in msg and "\n" not in msg
+    rd = LogReader(q)
+    s = rd.summary()
+    lost = _messages_in(p.read_bytes(), a, b - a)
+    got = list(rd.records())
+    assert len(got) == len(recs) - lost
+    assert s.damaged_chunks == 1 and s.lost_messages_damaged == lost
+    w = s.warnings[0]
+    assert w.startswith(f"{q}: recovered from damage: 1 damaged chunk skipped")
+    assert f"{lost} messages over" in w and " s of log time lost" in w and "\n" not in w
 
 
 @pytest.mark.parametrize(

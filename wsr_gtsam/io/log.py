@@ -30,7 +30,6 @@ import logging
 import math
 import os
 import struct
-import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -88,7 +87,7 @@ _FROM_MSG: dict[tuple[str, str], Callable[[Any], Record] | None] = {
 # --- MCAP container parsing (non-seeking) ------------------------------------------------
 
 _OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 1, 2, 3, 4, 5, 6
-_OP_METADATA, _OP_DATA_END = 0x0C, 0x0F
+_OP_MESSAGE_INDEX, _OP_METADATA, _OP_DATA_END = 0x07, 0x0C, 0x0F
 _KNOWN_OPS = frozenset(range(0x01, 0x10))
 _U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
 _REC = struct.Struct("<BQ")
@@ -118,6 +117,13 @@ class _FileContents:
     lost_span_ns: tuple[int, int] | None = None
     recovered_partial: int = 0
     lost_messages_estimate: int = 0
+    name: str = ""
+    losses: list[_Loss] = field(default_factory=list)  # damaged chunks skipped
+    damaged_spans: list[_Span] = field(default_factory=list)  # resynchronised over
+    damaged_records: list[str] = field(default_factory=list)  # other records skipped
+    damaged_tail: bool = False  # no intact record after a damaged span
+    summary_damaged: bool = False
+    orphans: int = 0  # messages on a channel whose definition was lost
 
 
 def _string(buf: memoryview, pos: int) -> tuple[str, int]:
@@ -141,16 +147,32 @@ def _string_map(buf: memoryview, pos: int) -> tuple[dict[str, str], int]:
 
 
 class _McapParser:
-    """One pass over an MCAP byte buffer; fills schemas, channels, messages, metadata."""
+    """One pass over an MCAP byte buffer; fills schemas, channels, messages, metadata.
+
+    Damage is recovered the way ``mcap recover`` does it: a chunk that fails its CRC
+    (or does not decompress, or holds a broken record) is skipped and its messages
+    counted as lost (exactly, from the message index records that follow it); a broken
+    record framing is resynchronised by a linear scan for the next intact chunk; the
+    summary section is never needed, so its damage costs nothing. Chunks are read and
+    checked with the ``mcap`` package (``Chunk.read``, ``breakup_chunk`` with CRC
+    validation, ``MessageIndex.read``); channels whose definition was lost with a
+    damaged chunk are taken from the summary section when it is intact.
+    """
 
     def __init__(self, name: str) -> None:
         self.name = name
         self.schemas: dict[int, tuple[str, str, bytes]] = {}
         self.channels: dict[int, _Conn] = {}
-        self.out = _FileContents()
+        self.out = _FileContents(name=name)
         self.msg_bytes = 0
         self.msg_count = 0
         self.last_log_time = 0
+        self._data: bytes = b""
+        self._summary_tried = False
+        self._summary_channels: dict[int, tuple[str, str, int]] = {}
+        self._loss: _Loss | None = None  # the skipped chunk whose message indexes follow
+        self._span: _Span | None = None  # the damaged span before the next intact chunk
+        self.chunk_bytes = 0
 
     def _schema(self, b: memoryview) -> None:
         (sid,) = _U16.unpack_from(b, 0)
@@ -163,6 +185,11 @@ class _McapParser:
         cid, sid = struct.unpack_from("<HH", b, 0)
         topic, pos = _string(b, 4)
         enc, pos = _string(b, pos)
+        self._add_channel(cid, sid, topic, enc)
+
+    def _add_channel(self, cid: int, sid: int, topic: str, enc: str) -> _Conn:
+        if sid and sid not in self.schemas:
+            self._read_summary()  # its schema record may have been lost with a chunk
         name, schema_enc, data = self.schemas.get(sid, ("", "", b""))
         if sid and sid not in self.schemas:
             raise _CorruptError(f"channel {topic} refers to schema {sid} not defined before it")
@@ -170,6 +197,42 @@ class _McapParser:
         conn = _Conn(topic=topic, msgtype=name, encoding=enc, schema=text)
         self.channels[cid] = conn
         self.out.conns.append(conn)
+        return conn
+
+    def _conn(self, cid: int) -> _Conn | None:
+        """The channel ``cid``, from the data section or (its record lost) the summary."""
+        conn = self.channels.get(cid)
+        if conn is not None:
+            return conn
+        self._read_summary()
+        got = self._summary_channels.get(cid)
+        if got is None:
+            return None
+        topic, enc, sid = got
+        try:
+            return self._add_channel(cid, sid, topic, enc)
+        except _CorruptError:
+            return None
+
+    def _read_summary(self) -> None:
+        """Schemas and channels of the summary section (mcap's SeekingReader), if intact."""
+        if self._summary_tried:
+            return
+        self._summary_tried = True
+        import io
+
+        from mcap.reader import make_reader
+
+        try:
+            summary = make_reader(io.BytesIO(self._data)).get_summary()
+        except Exception:  # damaged or absent: nothing to take from it
+            return
+        if summary is None:
+            return
+        for sid, sc in summary.schemas.items():
+            self.schemas.setdefault(sid, (sc.name, sc.encoding, bytes(sc.data)))
+        for cid, ch in summary.channels.items():
+            self._summary_channels[cid] = (ch.topic, ch.message_encoding, ch.schema_id)
 
     def _message(self, b: memoryview, pos: int, end: int) -> None:
         cid, _seq, log_time, _pub = _MSG.unpack_from(b, pos)
@@ -202,21 +265,141 @@ class _McapParser:
             raise _CorruptError("chunk ends inside a record")
         return pos
 
-    def _chunk(self, b: memoryview, offset: int) -> None:
-        _t0, _t1, size, crc = _CHUNK.unpack_from(b, 0)
-        comp, pos = _string(b, _CHUNK.size)
-        (n,) = _U64.unpack_from(b, pos)
-        data = b[pos + 8 : pos + 8 + n]
-        if len(data) != n:
+    def _read_chunk(self, b: memoryview, offset: int) -> tuple[Any, int]:
+        """The chunk record (mcap ``Chunk``) and its length as its own fields give it."""
+        import io
+
+        from mcap.data_stream import ReadDataStream
+        from mcap.records import Chunk
+
+        if len(b) < _CHUNK.size + 4 + 8:
+            raise _CorruptError(f"chunk at byte {offset} is shorter than its header")
+        (clen,) = _U32.unpack_from(b, _CHUNK.size)
+        if clen > 16:
+            raise _CorruptError(f"chunk at byte {offset} names no known compression")
+        (dlen,) = _U64.unpack_from(b, _CHUNK.size + 4 + clen)
+        own = _CHUNK.size + 4 + clen + 8 + dlen
+        if own > len(b):
             raise _CorruptError(f"chunk at byte {offset} is shorter than its length")
-        raw = _decompress(comp, data, size, offset)
-        if len(raw) != size:
+        try:
+            chunk = Chunk.read(ReadDataStream(io.BytesIO(bytes(b[:own]))))
+        except Exception as e:
+            raise _CorruptError(f"chunk at byte {offset}: {e or type(e).__name__}") from None
+        return chunk, own
+
+    def _chunk(self, b: memoryview, offset: int) -> int:
+        """Read one chunk's records (CRC checked); returns the chunk's own length."""
+        from mcap.records import Channel, Message, Schema
+        from mcap.stream_reader import breakup_chunk
+
+        chunk, own = self._read_chunk(b, offset)
+        if chunk.compression not in ("", "zstd", "lz4"):
             raise _CorruptError(
-                f"chunk at byte {offset} decompresses to {len(raw)} B, not {size} B"
+                f"chunk at byte {offset} uses unsupported compression {chunk.compression!r}"
             )
-        if crc and zlib.crc32(raw) != crc:
-            raise _CorruptError(f"chunk at byte {offset} fails its CRC check")
-        self._records(memoryview(raw))
+        # A size beyond any compression ratio is a damaged field, not a chunk to allocate.
+        if chunk.uncompressed_size > max(1 << 20, 4096 * len(chunk.data)):
+            raise _CorruptError(f"chunk at byte {offset} claims {chunk.uncompressed_size} B")
+        try:
+            records = breakup_chunk(chunk, validate_crc=True)
+        except Exception as e:
+            why = "fails its CRC check" if "crc" in str(e).lower() else f"is unreadable ({e})"
+            raise _CorruptError(f"chunk at byte {offset} {why}") from None
+        staged: list[tuple[_Conn, int, bytes]] = []
+        schemas, channels = dict(self.schemas), dict(self.channels)
+        try:
+            for r in records:
+                if isinstance(r, Schema):
+                    self.schemas[r.id] = (r.name, r.encoding, bytes(r.data))
+                elif isinstance(r, Channel):
+                    if r.id not in self.channels:
+                        self._add_channel(r.id, r.schema_id, r.topic, r.message_encoding)
+                elif isinstance(r, Message):
+                    conn = self._conn(r.channel_id)
+                    if conn is None:
+                        self.out.orphans += 1
+                        continue
+                    staged.append((conn, r.log_time, r.data))
+        except _CorruptError:
+            self.schemas, self.channels = schemas, channels
+            raise
+        for conn, t, data in staged:
+            conn.messages.append((t, data))
+            self.last_log_time = t
+            self.msg_count += 1
+            self.msg_bytes += len(data) + _MSG.size
+        self.chunk_bytes += len(b)
+        if self._span is not None:
+            self._span.after_ns = chunk.message_start_time
+            self._span = None
+        return own
+
+    def _skip_chunk(self, b: memoryview | None, offset: int, why: str) -> None:
+        """Count a damaged chunk as lost; its message indexes, read next, give the count."""
+        t0 = t1 = None
+        if b is not None and len(b) >= _CHUNK.size:
+            t0, t1, _size, _crc = _CHUNK.unpack_from(b, 0)
+        self._loss = _Loss(offset, why, t0, t1)
+        self.out.losses.append(self._loss)
+
+    def _message_index(self, b: memoryview) -> None:
+        import io
+
+        from mcap.data_stream import ReadDataStream
+        from mcap.records import MessageIndex
+
+        if self._loss is None:
+            return
+        try:
+            mi = MessageIndex.read(ReadDataStream(io.BytesIO(bytes(b))))
+        except Exception:
+            return
+        self._loss.count = (self._loss.count or 0) + len(mi.records)
+        self._loss.stamps.extend(t for t, _ in mi.records)
+
+    def _chunk_extent(self, buf: memoryview, pos: int) -> int | None:
+        """A chunk record's length as its own fields give it (None: fields unreadable)."""
+        n = len(buf)
+        at = pos + 9 + _CHUNK.size
+        if at + 4 > n:
+            return None
+        (clen,) = _U32.unpack_from(buf, at)
+        if clen > 16 or at + 4 + clen + 8 > n:
+            return None
+        (dlen,) = _U64.unpack_from(buf, at + 4 + clen)
+        return _CHUNK.size + 4 + clen + 8 + dlen
+
+    def _resync(self, buf: memoryview, start: int) -> int | None:
+        """Linear scan from ``start`` for the next record that reads whole: a chunk (CRC
+        checked) or the data-end record. Returns its offset, or None."""
+        from mcap.stream_reader import get_chunk_data_stream
+
+        data, n = self._data, len(self._data)
+        nxt_chunk, nxt_end = data.find(b"\x06", start), data.find(b"\x0f\x04", start)
+        while nxt_chunk >= 0 or nxt_end >= 0:
+            if nxt_end >= 0 and (nxt_chunk < 0 or nxt_end < nxt_chunk):
+                pos, nxt_end = nxt_end, data.find(b"\x0f\x04", nxt_end + 1)
+                if pos + 13 <= n and _REC.unpack_from(buf, pos)[1] == 4:
+                    end = pos + 13
+                    if end == n or data[end] in _KNOWN_OPS:
+                        return pos
+                continue
+            pos, nxt_chunk = nxt_chunk, data.find(b"\x06", nxt_chunk + 1)
+            if pos + 9 > n:
+                continue
+            length = _REC.unpack_from(buf, pos)[1]
+            if length < _CHUNK.size + 12 or pos + 9 + length > n:
+                continue
+            try:
+                chunk, _own = self._read_chunk(buf[pos + 9 : pos + 9 + length], pos)
+                if chunk.uncompressed_crc and chunk.uncompressed_size <= max(
+                    1 << 20, 4096 * len(chunk.data)
+                ):
+                    get_chunk_data_stream(chunk, validate_crc=True)
+                    return pos
+            except Exception:  # not a chunk after all: keep scanning
+                pass
+        return None
 
     def _partial_chunk(self, b: memoryview) -> None:
         """Recover the complete messages at the start of a chunk the file cuts off."""
@@ -230,10 +413,12 @@ class _McapParser:
             raw = _decompress_prefix(comp, b[pos + 8 :])
         except (_CorruptError, struct.error, ValueError):
             raw = b""
+        except Exception:  # a damaged stream decodes to nothing
+            raw = b""
         before = self.msg_count
         try:
             used = self._records(memoryview(raw), partial=True)
-        except (_CorruptError, struct.error):
+        except (_CorruptError, struct.error, UnicodeDecodeError):
             used = 0
         got = self.msg_count - before
         self.out.recovered_partial = got
@@ -242,6 +427,7 @@ class _McapParser:
         left = size - used
         if left > 0:
             # With no message seen yet there is no mean size: count at least one.
+            left = min(left, 1 << 30)
             self.out.lost_messages_estimate = max(1, round(left / (mean + 9))) if mean else 1
         if got:
             self.out.lost_span_ns = (min(self.last_log_time + 1, t1), t1)
@@ -254,20 +440,55 @@ class _McapParser:
             raise LogError(f"{self.name}: not an MCAP file (bad magic bytes)")
         if n < 8:
             raise LogError(f"{self.name}: MCAP file truncated inside its magic bytes")
+        self._data = data
         buf = memoryview(data)
-        pos, footer = 8, False
-        while pos < n:
-            if pos + 9 > n:
-                break
+        out = self.out
+        pos, footer, data_end, last_op = 8, False, False, 0
+        while pos + 9 <= n:
             op, length = _REC.unpack_from(buf, pos)
             end = pos + 9 + length
-            if op not in _KNOWN_OPS and op < 0x80:
-                raise LogError(f"{self.name}: corrupt record (opcode {op:#04x}) at byte {pos}")
-            if end > n:
-                if op == _OP_CHUNK:
+            if data_end:
+                # The summary section is never needed: follow its framing to the footer,
+                # and stop quietly where it is damaged.
+                if op not in _KNOWN_OPS:
+                    out.summary_damaged = True
+                    break
+                if end > n:
+                    break
+                pos = end
+                if op == _OP_FOOTER:
+                    footer = True
+                    break
+                continue
+            if op == _OP_CHUNK:
+                own = self._chunk_extent(buf, pos)
+                alt = pos + 9 + own if own is not None else end
+                # A damaged length field would swallow the records after the chunk (or
+                # cut it short): trust the chunk's own fields where they lead to a record.
+                if alt != end and alt <= n and (alt == n or data[alt] in _KNOWN_OPS):
+                    end = alt
+            known = op in _KNOWN_OPS or op >= 0x80
+            if not known or end > n:
+                # A record running past the end is a cut file, unless an intact record
+                # follows it (then its length field is what was damaged).
+                nxt = self._resync(buf, pos + 1)
+                if nxt is None and known and op == _OP_CHUNK:
                     self._partial_chunk(buf[pos + 9 : n])
-                break
+                    break
+                if nxt is None and known:
+                    break  # a record cut off by the end of the file: truncated
+                span = _Span(pos, nxt if nxt is not None else n, self.last_log_time or None)
+                out.damaged_spans.append(span)
+                self._span = span
+                if nxt is None:
+                    out.damaged_tail = True
+                    pos = n
+                    break
+                pos, last_op = nxt, 0
+                continue
             body = buf[pos + 9 : end]
+            if op != _OP_MESSAGE_INDEX:
+                self._loss = None
             try:
                 if op == _OP_CHUNK:
                     self._chunk(body, pos)
@@ -277,43 +498,62 @@ class _McapParser:
                     self._schema(body)
                 elif op == _OP_CHANNEL:
                     self._channel(body)
+                elif op == _OP_MESSAGE_INDEX:
+                    if self._loss is None and last_op not in (_OP_CHUNK, _OP_MESSAGE_INDEX):
+                        # index records after something that is no chunk: a chunk whose
+                        # record header was damaged into another kind of record
+                        self._skip_chunk(None, pos, "a damaged record header")
+                    self._message_index(body)
                 elif op == _OP_METADATA:
                     name, p = _string(body, 0)
                     meta, _ = _string_map(body, p)
-                    self.out.metadata.append((name, meta))
+                    out.metadata.append((name, meta))
+                elif op == _OP_DATA_END:
+                    data_end = True
+                elif op == _OP_FOOTER:
+                    footer = True
             except (_CorruptError, struct.error, UnicodeDecodeError) as e:
-                raise LogError(f"{self.name}: corrupt {_op_name(op)} at byte {pos}: {e}") from None
-            pos = end
-            if op == _OP_FOOTER:
-                footer = True
+                why = str(e) if op == _OP_CHUNK else f"corrupt {_op_name(op)}: {e}"
+                self._skip_chunk(body if op == _OP_CHUNK else None, pos, why)
+            pos, last_op = end, op
+            if footer:
                 break
-        if not footer:
-            self.out.truncated = True
-            self.out.lost_bytes = n - pos
-        return self.out
+        if not footer and not out.summary_damaged and not out.damaged_tail:
+            out.truncated = True
+            out.lost_bytes = n - pos
+        per_byte = self.msg_count / self.chunk_bytes if self.chunk_bytes else 0.0
+        for sp in out.damaged_spans:
+            sp.messages_estimate = round((sp.end - sp.start) * per_byte)
+        return out
+
+
+@dataclass
+class _Span:
+    """Bytes [start, end) skipped by resynchronisation; log times around them (ns)."""
+
+    start: int
+    end: int
+    before_ns: int | None
+    after_ns: int | None = None
+    messages_estimate: int = 0
+
+
+@dataclass
+class _Loss:
+    """A damaged chunk that was skipped: where, why, its time range and message count."""
+
+    offset: int
+    why: str
+    start_ns: int | None
+    end_ns: int | None
+    count: int | None = None  # from the message index records after it
+    stamps: list[int] = field(default_factory=list)
 
 
 def _op_name(op: int) -> str:
     return {_OP_CHUNK: "chunk", _OP_MESSAGE: "message", _OP_SCHEMA: "schema"}.get(
         op, "channel" if op == _OP_CHANNEL else f"record {op:#04x}"
     )
-
-
-def _decompress(comp: str, data: memoryview, size: int, offset: int) -> bytes:
-    try:
-        if comp == "":
-            return bytes(data)
-        if comp == "zstd":
-            import zstandard
-
-            return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
-        if comp == "lz4":
-            import lz4.frame
-
-            return bytes(lz4.frame.decompress(data))
-    except Exception as e:
-        raise _CorruptError(f"chunk at byte {offset} does not decompress ({comp}): {e}") from None
-    raise _CorruptError(f"chunk at byte {offset} uses unsupported compression {comp!r}")
 
 
 def _decompress_prefix(comp: str, data: memoryview) -> bytes:
@@ -367,6 +607,9 @@ class LogSummary:
     recovered_from_partial_chunk: int
     lost_span_ns: tuple[int, int] | None  # log-time span of the cut chunk not recovered
     warnings: tuple[str, ...]
+    damaged_chunks: int = 0  # chunks skipped (CRC, compression, broken records)
+    damaged_bytes: int = 0  # bytes skipped by resynchronising over broken framing
+    lost_messages_damaged: int = 0  # messages lost with them (counted or estimated)
 
     def counts(self) -> dict[str, int]:
         """Message count per topic name."""
@@ -385,25 +628,74 @@ def _log_files(path: Path) -> tuple[list[Path], str]:
         if not mcaps:
             raise LogError(f"{path}: a directory without metadata.yaml or .mcap files")
         return mcaps, "mcap"
-    from ruamel.yaml import YAML
-
-    try:
-        info = YAML(typ="safe").load(meta.read_text())["rosbag2_bagfile_information"]
-    except Exception as e:
-        raise LogError(f"{meta}: not a rosbag2 metadata file ({e})") from None
-    storage = str(info.get("storage_identifier", "mcap"))
-    if str(info.get("compression_mode", "")).upper() == "FILE":
+    info = _bag_info(meta)
+    storage = info["storage_identifier"]
+    if info["compression_mode"].upper() == "FILE":
         raise LogError(f"{path}: file-compressed rosbag2 is not supported; decompress it first")
     if storage == "sqlite3":
         return [path], "sqlite3"
     if storage != "mcap":
-        raise LogError(f"{path}: unsupported rosbag2 storage {storage!r}")
-    rel = info.get("relative_file_paths") or [p.name for p in sorted(path.glob("*.mcap"))]
+        raise LogError(f"{meta}: storage_identifier: unsupported rosbag2 storage {storage!r}")
+    rel = info["relative_file_paths"] or [p.name for p in sorted(path.glob("*.mcap"))]
     files = [path / r for r in rel]
     for f in files:
         if not f.is_file():
             raise LogError(f"{path}: metadata.yaml lists {f.name}, which is missing")
     return files, "mcap"
+
+
+def _bag_info(meta: Path) -> dict[str, Any]:
+    """The fields of a rosbag2 ``metadata.yaml`` this reader uses, shape-checked.
+
+    Returns ``storage_identifier`` (str), ``compression_mode`` (str) and
+    ``relative_file_paths`` (list of relative str paths, possibly empty); anything
+    else of the wrong shape is a ``LogError`` naming the first wrong field.
+    """
+    from ruamel.yaml import YAML
+
+    try:
+        doc = YAML(typ="safe").load(meta.read_text())
+    except Exception as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise LogError(f"{meta}: not a rosbag2 metadata file (YAML: {first})") from None
+    top = "rosbag2_bagfile_information"
+    if not isinstance(doc, dict) or top not in doc:
+        got = type(doc).__name__ if not isinstance(doc, dict) else "no such key"
+        raise LogError(f"{meta}: {top}: expected a mapping at the top level ({got})")
+    info = doc[top]
+    if not isinstance(info, dict):
+        raise LogError(f"{meta}: {top}: expected a mapping, got {_yaml_kind(info)}")
+    out: dict[str, Any] = {}
+    for key, default in (("storage_identifier", "mcap"), ("compression_mode", "")):
+        v = info.get(key, default)
+        v = default if v is None else v
+        if not isinstance(v, str):
+            raise LogError(f"{meta}: {top}.{key}: expected a string, got {_yaml_kind(v)}")
+        out[key] = v
+    rel = info.get("relative_file_paths")
+    rel = [] if rel is None else rel
+    if not isinstance(rel, list):
+        raise LogError(f"{meta}: {top}.relative_file_paths: expected a list, got {_yaml_kind(rel)}")
+    for i, item in enumerate(rel):
+        if not isinstance(item, str) or not item:
+            raise LogError(
+                f"{meta}: {top}.relative_file_paths[{i}]: expected a file name,"
+                f" got {_yaml_kind(item)}"
+            )
+        p = Path(item)
+        if p.is_absolute() or ".." in p.parts:
+            raise LogError(
+                f"{meta}: {top}.relative_file_paths[{i}]: {item!r} is not inside the bag"
+            )
+    out["relative_file_paths"] = rel
+    return out
+
+
+def _yaml_kind(v: object) -> str:
+    if v is None:
+        return "null"
+    text = repr(v)
+    return f"{type(v).__name__} {text if len(text) <= 40 else text[:37] + '...'}"
 
 
 def _read_sqlite(path: Path) -> _FileContents:
@@ -446,6 +738,58 @@ def _truth_from_metadata(name: str, meta: dict[str, str]) -> WindowTruth:
         raise LogError(f"{name}: bad {GROUND_TRUTH_METADATA} metadata: {e}") from None
     return WindowTruth(
         corners=c, frame_height_m=height, extra={str(k): str(v) for k, v in extra.items()}
+    )
+
+
+def _damage_report(fc: _FileContents) -> tuple[str, int, int, int]:
+    """One warning line for a file's damage (empty if none), chunks, bytes, messages lost."""
+    parts: list[str] = []
+    lost = 0
+    stamps: list[int] = []
+    if fc.losses:
+        counted = [x.count for x in fc.losses if x.count is not None]
+        lost += sum(counted)
+        for x in fc.losses:
+            if x.stamps:
+                stamps += [min(x.stamps), max(x.stamps)]
+            elif x.start_ns is not None and x.end_ns is not None and x.end_ns >= x.start_ns:
+                stamps += [x.start_ns, x.end_ns]
+        first = fc.losses[0]
+        n = len(fc.losses)
+        what = (
+            f"{n} damaged chunk{'s' * (n > 1)} skipped (first at byte {first.offset}: {first.why})"
+        )
+        if len(counted) < n:
+            what += f"; {n - len(counted)} without a message index"
+        parts.append(what)
+    spans = fc.damaged_spans
+    nbytes = sum(sp.end - sp.start for sp in spans)
+    if spans:
+        est = sum(sp.messages_estimate for sp in spans)
+        lost += est
+        for sp in spans:
+            if sp.before_ns is not None and sp.after_ns is not None:
+                stamps += [sp.before_ns, sp.after_ns]
+        tail = " to the end of the file" if fc.damaged_tail else ""
+        parts.append(
+            f"{nbytes} B of broken records{tail} skipped over by a linear scan"
+            f" (first at byte {spans[0].start}), about {est} messages"
+        )
+    if fc.orphans:
+        lost += fc.orphans
+        parts.append(f"{fc.orphans} messages on channels whose definition was lost")
+    if not parts:
+        return "", 0, 0, 0
+    secs = ""
+    if len(stamps) >= 2:
+        # the messages lost lie within these log times; their span is what was lost
+        lo, hi = min(stamps), max(stamps)
+        secs = f" over {(hi - lo) / 1e9:.2f} s of log time"
+    return (
+        f"{fc.name}: recovered from damage: {'; '.join(parts)}: {lost} messages{secs} lost",
+        len(fc.losses),
+        nbytes,
+        lost,
     )
 
 
@@ -553,6 +897,8 @@ class LogReader:
             topic = getattr(self.topics, r)
             if not counts.get(topic):
                 cut = "; the file is truncated" if any(fc.truncated for fc in contents) else ""
+                if any(fc.losses or fc.damaged_spans for fc in contents):
+                    cut += "; the file is damaged (what could be read was used)"
                 raise LogError(f"{name}: no messages on {topic} (topics present: {present}){cut}")
 
         # Merge all streams by a stable sort: equal stamps keep the role order of
@@ -604,6 +950,11 @@ class LogReader:
             log.warning(msg)
         for w in warnings[1 if truncated else 0 :]:
             log.info("%s: %s", name, w)
+        damage = [_damage_report(fc) for fc in contents]
+        for text, _, _, _ in damage:
+            if text:
+                warnings.insert(0, text)
+                log.warning("%s", text)
 
         self._summary = LogSummary(
             path=name,
@@ -623,6 +974,9 @@ class LogReader:
             recovered_from_partial_chunk=recovered,
             lost_span_ns=span,
             warnings=tuple(warnings),
+            damaged_chunks=sum(d[1] for d in damage),
+            damaged_bytes=sum(d[2] for d in damage),
+            lost_messages_damaged=sum(d[3] for d in damage),
         )
 
     def _decode(self, topic: str, msgtype: str, raw: memoryview | bytes, stamp: int) -> Any:
