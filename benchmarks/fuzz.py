@@ -401,12 +401,17 @@ def _backwards(every: int) -> MsgFn:
 
 
 def _gap(seconds: int) -> MsgFn:
+    first: list[int] = []
+
     def f(topic: str, msg: Any, t: int, i: int) -> list[tuple[Any, int]]:
+        if not first:
+            first.append(t)
+        if t < first[0] + 10 * 10**9:
+            return [(msg, t)]
         h = _header_of(msg)
-        if h is not None and int(h.stamp.sec) >= 10:
+        if h is not None:
             h.stamp.sec = min(int(h.stamp.sec) + seconds, 2**31 - 1)
-            return [(msg, t + seconds * 10**9)]
-        return [(msg, t)]
+        return [(msg, t + seconds * 10**9)]
 
     return f
 
@@ -505,7 +510,21 @@ def _window_error(
     shape = doc.get("shape")
     if not isinstance(shape, dict) or "corners" not in shape:
         return None  # the result says why there is no window
-    got = np.array(shape["corners"], dtype=float)
+    return _corner_side_error(shape["corners"], shape.get("sides_m", []), truth, placed)
+
+
+def _window_error_of(
+    shape: Any, truth: tuple[tuple[float, float], ...], placed: bool = True
+) -> float:
+    """:func:`_window_error` of a ``WindowShape`` (in-process runs)."""
+    return _corner_side_error(shape.corners, shape.sides_m, truth, placed)
+
+
+def _corner_side_error(
+    corners: Any, sides: Any, truth: tuple[tuple[float, float], ...], placed: bool
+) -> float:
+    shape = {"sides_m": list(sides)}
+    got = np.array(corners, dtype=float)
     want = np.array(truth, dtype=float)
     if got.shape != want.shape or not np.all(np.isfinite(got)):
         return math.inf

@@ -19,7 +19,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from wsr_gtsam.errors import WsrError
+from wsr_gtsam.errors import WarningTally, WsrError
 
 app = typer.Typer(
     name="wsr",
@@ -39,16 +39,21 @@ def _errors(fn: F) -> F:
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
+        # repeated warnings: one line per kind with its count (at the end for batch runs)
+        tally = WarningTally.install(defer=fn.__name__ not in ("live", "record_cmd", "teleop_cmd"))
         try:
             return fn(*args, **kwargs)
         except WsrError as exc:
             if _state["debug"]:
                 raise
+            tally.flush()
             err.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
             raise typer.Exit(1) from None
         except KeyboardInterrupt:
             err.print("interrupted")
             raise typer.Exit(130) from None
+        finally:
+            tally.flush()
 
     return wrapper  # type: ignore[return-value]
 

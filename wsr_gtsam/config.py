@@ -254,6 +254,31 @@ class TopicsConfig:
     ground_truth: str = "/ground_truth"
 
 
+# --------------------------------------------------------------------------- input checks
+
+
+@dataclass(frozen=True)
+class InputConfig:
+    """Limits past which a logged message is physically impossible or inconsistent.
+
+    Odometry, commands and gyro samples beyond the speed or yaw-rate limit are
+    dropped and counted (a robot on a window moves well under 1 m/s). A stamp
+    jump or gap beyond ``max_gap_s`` on any stream is an error naming the topic
+    and the stamp (a wrapped int32 seconds field jumps by ~4.3e9 s). A
+    quaternion whose norm is off 1 by more than ``quaternion_tolerance`` is a
+    dropped message (odometry, IMU with an orientation) or an error (tf). A scan
+    whose ``angle_max`` differs from ``angle_min + (n−1)·angle_increment`` by
+    more than one increment plus ``scan_angle_tolerance_rad`` is an error.
+    """
+
+    max_speed_mps: float = 5.0  # m/s, |v| and the pose step over Δt
+    max_yaw_rate_radps: float = 20.0  # rad/s, |ω| and the heading step over Δt
+    max_gap_s: float = 3600.0  # s, largest jump or gap between stamps of a stream
+    quaternion_tolerance: float = 1e-3  # |‖q‖ − 1| allowed
+    scan_angle_tolerance_rad: float = 1e-3  # rad, beyond one increment of slack
+    max_rejected_in_a_row: int = 100  # consecutive impossible odometry steps: an error
+
+
 @dataclass(frozen=True)
 class Config:
     """Everything the estimator and the CLI read."""
@@ -267,6 +292,7 @@ class Config:
     shape: ShapeConfig = field(default_factory=ShapeConfig)
     window: WindowGraphConfig = field(default_factory=WindowGraphConfig)
     topics: TopicsConfig = field(default_factory=TopicsConfig)
+    input: InputConfig = field(default_factory=InputConfig)
 
 
 # --------------------------------------------------------------------------- presets

@@ -8,10 +8,11 @@ only formats the :class:`RunResult` this returns; nothing here prints.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,7 +26,7 @@ from wsr_gtsam.core.estimator import Estimator
 from wsr_gtsam.core.frames import STAGES, FrameTracker, StageDots, stage_dots
 from wsr_gtsam.core.metrics import StageError, truth_error
 from wsr_gtsam.core.shape import WindowShape, fit_window, fit_window_mc
-from wsr_gtsam.errors import EstimationError
+from wsr_gtsam.errors import EstimationError, WsrError
 from wsr_gtsam.records import Mount, Record, TruePose, WindowTruth
 
 log = logging.getLogger(__name__)
@@ -133,6 +134,18 @@ def remap_topics(topics: TopicsConfig, remaps: Iterable[str]) -> TopicsConfig:
     return dataclasses.replace(topics, **changes)
 
 
+@contextlib.contextmanager
+def solver_stage(stage: str) -> Iterator[None]:
+    """Turn a GTSAM failure (``RuntimeError``, e.g. an indeterminate linear system from
+    degenerate input) into an ``EstimationError`` naming the stage, never a traceback."""
+    try:
+        yield
+    except RuntimeError as e:
+        text = " ".join(str(e).split())
+        text = text if len(text) <= 200 else text[:197] + "..."
+        raise EstimationError(f"{stage}: the solver failed: {text}") from None
+
+
 def run_records(
     records: Iterable[Record],
     config: Config,
@@ -147,14 +160,15 @@ def run_records(
     est.set_scan_handler(tracker)
     t0 = time.perf_counter()
     last_report = t0
-    for i, rec in enumerate(records):
-        est.add(rec)
-        if progress is not None and span_ns is not None and i % 512 == 0:
-            now = time.perf_counter()
-            if now - last_report > 0.1:
-                last_report = now
-                lo, hi = span_ns
-                progress(min(1.0, max(0.0, (rec.stamp_ns - lo) / max(hi - lo, 1))))
+    with solver_stage("incremental estimation"):
+        for i, rec in enumerate(records):
+            est.add(rec)
+            if progress is not None and span_ns is not None and i % 512 == 0:
+                now = time.perf_counter()
+                if now - last_report > 0.1:
+                    last_report = now
+                    lo, hi = span_ns
+                    progress(min(1.0, max(0.0, (rec.stamp_ns - lo) / max(hi - lo, 1))))
     if progress is not None:
         progress(1.0)
     return est, tracker, time.perf_counter() - t0
@@ -170,14 +184,16 @@ def solve_stages(
     """Final batch solve, frame dots of each stage, window fits (and the window graph)."""
     timings: dict[str, float] = {}
     t = time.perf_counter()
-    estimate = est.finish(solver)
+    with solver_stage(f"pose adjustment ({solver or config.adjust.solver})"):
+        estimate = est.finish(solver)
     timings["solve"] = time.perf_counter() - t
     window_graph = None
     if config.window.enabled:
         from wsr_gtsam.core.window_graph import solve_for_estimator
 
         t = time.perf_counter()
-        window_graph = solve_for_estimator(est, tracker, estimate, config)
+        with solver_stage("window graph"):
+            window_graph = solve_for_estimator(est, tracker, estimate, config)
         estimate = dataclasses.replace(
             estimate, optimized=window_graph.poses, covariances=window_graph.covariances
         )
@@ -237,13 +253,59 @@ def optimize_log(
     """Re-optimise one log (``.mcap`` file or rosbag2 directory); write the result folder.
 
     ``solver`` overrides ``config.adjust.solver`` for the pose adjustment
-    (``isam2``, ``lm`` or ``plain``). Raises ``WsrError`` subclasses only.
+    (``isam2``, ``lm`` or ``plain``). Raises ``WsrError`` subclasses only, each
+    naming the log (content errors from the estimator are prefixed with its path).
     """
+    try:
+        return _optimize_log(
+            path, config, solver=solver, out_dir=out_dir, rrd=rrd, report=report, progress=progress
+        )
+    except WsrError as e:
+        raise with_source(e, path) from None
+
+
+def with_source(e: WsrError, path: str | Path) -> WsrError:
+    """``e`` with its message prefixed by the log's path, unless it names the log already."""
+    text = str(e)
+    p = str(path)
+    if p in text or (Path(p).name and text.startswith(Path(p).name)):
+        return e
+    return type(e)(f"{p}: {text}")
+
+
+def impossible_motion_warnings(est: Estimator, config: Config) -> list[str]:
+    """One line per topic whose physically impossible messages the estimator dropped."""
+    lim = config.input
+    topics = {
+        "odom": config.topics.odom, "cmd_vel": config.topics.cmd_vel, "imu": config.topics.imu,
+    }  # fmt: skip
+    out = []
+    for key, n in est.stats().items():
+        if key.startswith("rejected_") and isinstance(n, int) and n:
+            topic = topics.get(key.removeprefix("rejected_"), key)
+            out.append(
+                f"{topic}: {n} messages dropped: physically impossible motion (beyond"
+                f" input.max_speed_mps = {lim.max_speed_mps:g} m/s or input.max_yaw_rate_radps"
+                f" = {lim.max_yaw_rate_radps:g} rad/s)"
+            )
+    return out
+
+
+def _optimize_log(
+    path: str | Path,
+    config: Config,
+    *,
+    solver: str | None,
+    out_dir: str | Path | None,
+    rrd: str | Path | None,
+    report: bool,
+    progress: Progress | None,
+) -> RunResult:
     from wsr_gtsam.io.log import LogReader
 
     timings: dict[str, float] = {}
     t = time.perf_counter()
-    with LogReader(path, config.topics) as reader:
+    with LogReader(path, config.topics, limits=config.input) as reader:
         summary = reader.summary()
         timings["index"] = time.perf_counter() - t
         mount, mount_source = mount_from(config, reader.mount)
@@ -269,7 +331,7 @@ def optimize_log(
         timings=timings,
     )
     result.log_summary = summary
-    result.warnings = list(summary.warnings)
+    result.warnings = list(summary.warnings) + impossible_motion_warnings(est, config)
     if out_dir is not None:
         t = time.perf_counter()
         write_outputs(result, out_dir, rrd=rrd, report=report)

@@ -15,6 +15,11 @@ Bad input, and what happens (never a silent wrong answer):
 * A stamp going backwards on a topic (odometry: not strictly after the last):
   the message is dropped, with a logged warning and a count in
   ``stats["dropped_<topic>"]``.
+* Physically impossible motion — a twist, command or gyro rate, or the pose step
+  from the last accepted odometry over Δt, beyond ``input.max_speed_mps`` or
+  ``input.max_yaw_rate_radps``: the message is dropped, with a logged warning and
+  a count in ``stats["rejected_<topic>"]``; more than
+  ``input.max_rejected_in_a_row`` odometry messages in a row: ``InputError``.
 * A gap between odometry messages over ``ekf.max_gap_s``: the EKF restarts at
   the odometry pose instead of predicting over the gap (see ``ekf.py``);
   counted in ``stats["ekf_gap_resets"]``.
@@ -117,6 +122,9 @@ class Estimator:
         self._imu_w = Rows(())
         self._last_stamp: dict[str, int] = {}
         self._dropped: dict[str, int] = {}
+        self._rejected: dict[str, int] = {}  # physically impossible messages (input limits)
+        self._last_odom: Odometry | None = None
+        self._in_a_row = 0
         self._counts = {"cmd_vel": 0, "odom": 0, "imu": 0, "scan": 0, "ground_truth": 0}
         self._scans: deque[Scan] = deque()
         self._handler: ScanHandler | None = None
@@ -131,19 +139,26 @@ class Estimator:
             stamp = self._stamp(t.odom, record.stamp_ns)
             _finite(t.odom, stamp, x=record.x, y=record.y, theta=record.theta)
             _finite(t.odom, stamp, v=record.v, omega=record.omega)
-            if self._accept("odom", t.odom, stamp, strict=True):
+            if self._possible_odometry(t.odom, stamp, record) and self._accept(
+                "odom", t.odom, stamp, strict=True
+            ):
+                self._last_odom = record
                 self._add_odometry(stamp, record)
         elif isinstance(record, Command):
             stamp = self._stamp(t.cmd_vel, record.stamp_ns)
             _finite(t.cmd_vel, stamp, v=record.v, omega=record.omega)
-            if self._accept("cmd_vel", t.cmd_vel, stamp, strict=False):
+            if self._possible("cmd_vel", t.cmd_vel, stamp, record.v, record.omega) and (
+                self._accept("cmd_vel", t.cmd_vel, stamp, strict=False)
+            ):
                 self.ekf.add_command(stamp, record.v, record.omega)
         elif isinstance(record, Imu):
             stamp = self._stamp(t.imu, record.stamp_ns)
             g, a = record.gyro, record.accel
             _finite(t.imu, stamp, gyro_x=g[0], gyro_y=g[1], gyro_z=g[2])
             _finite(t.imu, stamp, accel_x=a[0], accel_y=a[1], accel_z=a[2])
-            if self._accept("imu", t.imu, stamp, strict=False):
+            if self._possible("imu", t.imu, stamp, 0.0, g[2]) and self._accept(
+                "imu", t.imu, stamp, strict=False
+            ):
                 self.imu.append(record)
                 self._imu_t.append(stamp)
                 self._imu_w.append(record.yaw_rate)
@@ -177,6 +192,52 @@ class Estimator:
         if isinstance(stamp, bool) or not isinstance(stamp, int | np.integer):
             raise InputError(f"{topic} message: stamp {stamp!r} is not integer nanoseconds")
         return int(stamp)
+
+    def _possible(self, key: str, topic: str, stamp: int, v: float, omega: float) -> bool:
+        """Speed and yaw rate within ``input`` limits; else the message is dropped, counted."""
+        lim = self.config.input
+        if abs(v) <= lim.max_speed_mps and abs(omega) <= lim.max_yaw_rate_radps:
+            return True
+        self._reject(key, topic, stamp, f"v {v:.6g} m/s, ω {omega:.6g} rad/s")
+        return False
+
+    def _possible_odometry(self, topic: str, stamp: int, o: Odometry) -> bool:
+        """The twist and the pose step from the last accepted odometry within the limits."""
+        lim = self.config.input
+        if not self._possible("odom", topic, stamp, o.v, o.omega):
+            return self._rejected_in_a_row(topic, stamp)
+        last = self._last_odom
+        if last is None or stamp <= last.stamp_ns:
+            return True  # the first, or a stamp _accept drops
+        dt = (stamp - last.stamp_ns) * 1e-9
+        speed = math.hypot(o.x - last.x, o.y - last.y) / dt
+        turn = abs(math.remainder(o.theta - last.theta, 2 * math.pi)) / dt
+        if speed <= lim.max_speed_mps and turn <= lim.max_yaw_rate_radps:
+            self._in_a_row = 0
+            return True
+        self._reject("odom", topic, stamp, f"pose step {speed:.6g} m/s, {turn:.6g} rad/s")
+        return self._rejected_in_a_row(topic, stamp)
+
+    def _rejected_in_a_row(self, topic: str, stamp: int) -> bool:
+        self._in_a_row += 1
+        if self._in_a_row > self.config.input.max_rejected_in_a_row:
+            raise InputError(
+                f"{topic} message at stamp {stamp} ns: {self._in_a_row} odometry messages in a"
+                " row imply impossible motion (a reset or a jump of the odometry frame):"
+                " cannot continue"
+            )
+        return False
+
+    def _reject(self, key: str, topic: str, stamp: int, what: str) -> None:
+        n = self._rejected.get(key, 0) + 1
+        self._rejected[key] = n
+        lim = self.config.input
+        if n <= 5 or n % 1000 == 0:
+            log.warning(
+                "%s message at stamp %d ns: physically impossible (%s; limits %g m/s, %g rad/s):"
+                " dropped (%d so far)",
+                topic, stamp, what, lim.max_speed_mps, lim.max_yaw_rate_radps, n,
+            )  # fmt: skip
 
     def _accept(self, key: str, topic: str, stamp: int, *, strict: bool) -> bool:
         last = self._last_stamp.get(key)
@@ -277,6 +338,7 @@ class Estimator:
         e = self.ekf.stats
         out: dict[str, float | int | str] = {f"n_{k}": v for k, v in self._counts.items()}
         out.update({f"dropped_{k}": v for k, v in self._dropped.items()})
+        out.update({f"rejected_{k}": v for k, v in self._rejected.items()})
         out.update(
             ekf_twist_fallback_steps=e.n_twist_fallback,
             ekf_gap_resets=e.n_gap_resets,

@@ -275,11 +275,24 @@ def solve_lm(
     params.setRelativeErrorTol(1e-14)
     params.setAbsoluteErrorTol(1e-16)
     opt = gtsam.LevenbergMarquardtOptimizer(g, values, params)
-    result = opt.optimize()
+    try:
+        result = opt.optimize()
+    except RuntimeError as e:
+        raise EstimationError(f"pose adjustment (LM): {_first_line(e)}") from None
     poses = values_to_poses(result, graph.n)
     if covariances:
-        m = gtsam.Marginals(g, result)
-        covs = np.array([m.marginalCovariance(X(k)) for k in range(graph.n)]).reshape(-1, 3, 3)
+        try:
+            m = gtsam.Marginals(g, result)
+            rows = [m.marginalCovariance(X(k)) for k in range(graph.n)]
+        except RuntimeError as e:
+            raise EstimationError(f"pose adjustment (LM) marginals: {_first_line(e)}") from None
+        covs = np.array(rows).reshape(-1, 3, 3)
     else:
         covs = np.full((graph.n, 3, 3), np.nan)
     return Solution(poses, covs, int(opt.iterations()), float(g.error(result)), "lm")
+
+
+def _first_line(e: BaseException) -> str:
+    """A GTSAM exception's message as one line (its text spans several)."""
+    text = " ".join(str(e).split())
+    return text if len(text) <= 200 else text[:197] + "..."

@@ -410,6 +410,10 @@ class GyroData:
     segment: IntArray  # (N−1,) bias variable of each edge
     n_segments: int
     stationary_bias: list[tuple[int, float, float]]  # (segment, mean rad/s, σ rad/s)
+    # (n_segments−1,) bias_segment_s steps from each bias variable to the next: 1 but
+    # across a time gap, whose empty segments get no variable (memory does not grow
+    # with a gap); None: all 1
+    steps: IntArray | None = None
 
 
 def gyro_data(
@@ -447,8 +451,12 @@ def gyro_data(
     ang = np.interp(tk, ti, cum)
     turn = np.diff(ang)
     dt = np.diff(tk)
-    seg = np.floor((tk[:-1] - tk[0]) / max(segment_s, 1e-9)).astype(np.int64)
-    n_seg = int(seg.max()) + 1 if len(seg) else 1
+    raw_seg = np.floor((tk[:-1] - tk[0]) / max(segment_s, 1e-9)).astype(np.int64)
+    # one bias variable per segment that holds a keyframe edge (dense indices)
+    occupied, seg = np.unique(raw_seg, return_inverse=True)
+    seg = seg.astype(np.int64)
+    n_seg = len(occupied) if len(raw_seg) else 1
+    steps = np.diff(occupied).astype(np.int64) if len(occupied) > 1 else None
     # stationary samples
     ot = np.asarray(odom_stamps_ns, dtype=np.int64)
     op = np.asarray(odom_poses, dtype=float)
@@ -472,11 +480,12 @@ def gyro_data(
         if s1 - s0 < min_still_samples:
             continue
         tm = 0.5 * (ti[s0] + ti[s1 - 1])
-        sg = int(np.clip(np.floor((tm - tk[0]) / max(segment_s, 1e-9)), 0, n_seg - 1))
+        raw = np.floor((tm - tk[0]) / max(segment_s, 1e-9))
+        sg = int(np.clip(np.searchsorted(occupied, raw, side="right") - 1, 0, n_seg - 1))
         vals = w[s0:s1]
         sigma = max(float(np.std(vals)) / np.sqrt(len(vals)), 1e-5)
         priors.append((sg, float(np.mean(vals)), sigma))
-    return GyroData(turn, dt, seg, n_seg, priors)
+    return GyroData(turn, dt, seg, n_seg, priors, steps)
 
 
 @dataclass(frozen=True)
@@ -1641,9 +1650,13 @@ def fixed_factors(
         )
         walk = wc.gyro_bias_walk * np.sqrt(wc.bias_segment_s)
         for i in range(n_seg - 1):
+            k = 1 if gyro.steps is None or i >= len(gyro.steps) else int(gyro.steps[i])
             g.add(
                 gtsam.BetweenFactorVector(
-                    B(i), B(i + 1), np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, walk)
+                    B(i),
+                    B(i + 1),
+                    np.zeros(1),
+                    gtsam.noiseModel.Isotropic.Sigma(1, walk * np.sqrt(k)),
                 )
             )
         g.add(

@@ -39,7 +39,7 @@ import numpy as np
 from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
 
-from wsr_gtsam.config import TopicsConfig
+from wsr_gtsam.config import InputConfig, TopicsConfig
 from wsr_gtsam.errors import ConfigError, LogError
 from wsr_gtsam.io import ros_types as rt
 from wsr_gtsam.io.ros_types import path_msg, pointcloud_msg, polygon_msg
@@ -811,9 +811,11 @@ class LogReader:
         topics: TopicsConfig = TopicsConfig(),  # noqa: B008 - frozen, so sharing is safe
         *,
         require: tuple[str, ...] = ("odom",),
+        limits: InputConfig = InputConfig(),  # noqa: B008 - frozen, so sharing is safe
     ) -> None:
         self.path = Path(path)
         self.topics = topics
+        self.limits = limits
         for r in require:
             if r not in _ROLE_TYPES:
                 raise ConfigError(f"require: unknown topic key {r!r} (one of {list(_ROLE_TYPES)})")
@@ -875,6 +877,12 @@ class LogReader:
                     except (struct.error, IndexError):
                         raise LogError(f"{name}: corrupt {msgtype} message on {topic}") from None
                     arr = np.asarray(st, dtype=np.int64)
+                    self._check_stamps(topic, arr)
+                    keep = self._check_content(role, topic, msgtype, msgs, arr, warnings)
+                    if keep is not None:
+                        msgs = [m for m, k in zip(msgs, keep, strict=True) if k]
+                        arr = arr[keep]
+                        st = arr.tolist()
                     back = int(np.count_nonzero(np.diff(arr) < 0)) if len(arr) > 1 else 0
                     if back:
                         warnings.append(f"{topic}: stamps go backwards {back} times (re-sorted)")
@@ -901,6 +909,7 @@ class LogReader:
                     cut += "; the file is damaged (what could be read was used)"
                 raise LogError(f"{name}: no messages on {topic} (topics present: {present}){cut}")
 
+        self._check_clocks()
         # Merge all streams by a stable sort: equal stamps keep the role order of
         # _STREAM_ROLES (the simulator's record order), then the order stored in the log.
         self._streams.sort(key=lambda x: _STREAM_ROLES.index(x[0]))
@@ -979,6 +988,137 @@ class LogReader:
             lost_messages_damaged=sum(d[3] for d in damage),
         )
 
+    # Content checks at the scan: a log that would give a wrong answer is refused (or
+    # its impossible messages dropped and counted) before any estimation starts.
+    def _check_stamps(self, topic: str, arr: np.ndarray) -> None:
+        """Negative stamps (a wrapped int32 seconds field) or a jump past the gap limit."""
+        name, lim = str(self.path), self.limits
+        if not len(arr):
+            return
+        neg = np.flatnonzero(arr < 0)
+        if len(neg):
+            i = int(neg[0])
+            raise LogError(
+                f"{name}: {topic}: header stamp {int(arr[i])} ns of message {i} is negative"
+                " (its int32 seconds wrapped, or the clock is unset)"
+            )
+        if len(arr) > 1:
+            d = np.diff(arr)
+            big = np.flatnonzero(np.abs(d) > lim.max_gap_s * 1e9)
+            if len(big):
+                i = int(big[0])
+                raise LogError(
+                    f"{name}: {topic} at stamp {int(arr[i + 1])} ns: the stamp jumps by"
+                    f" {d[i] / 1e9:+.6g} s from the message before (more than"
+                    f" input.max_gap_s = {lim.max_gap_s:g} s)"
+                )
+
+    def _check_clocks(self) -> None:
+        """Streams on clocks too far apart to be one recording (the merged stamps' gaps)."""
+        name, lim = str(self.path), self.limits
+        spans = sorted((st[0], st[-1], topic) for _, topic, _, _, st in self._streams if st)
+        end = None
+        for lo, hi, topic in spans:
+            if end is not None and lo - end[0] > lim.max_gap_s * 1e9:
+                raise LogError(
+                    f"{name}: {topic} at stamp {lo} ns starts {(lo - end[0]) / 1e9:.6g} s after"
+                    f" {end[1]} ends (more than input.max_gap_s = {lim.max_gap_s:g} s):"
+                    " the topics are on different clocks"
+                )
+            if end is None or hi > end[0]:
+                end = (hi, topic)
+
+    def _check_content(
+        self,
+        role: str,
+        topic: str,
+        msgtype: str,
+        msgs: list[tuple[int, memoryview | bytes]],
+        stamps: np.ndarray,
+        warnings: list[str],
+    ) -> np.ndarray | None:
+        """Scan geometry (an error) and quaternion norms (a drop); the mask of kept messages."""
+        name, lim = str(self.path), self.limits
+        if role == "scan":
+            for (t, raw), stamp in zip(msgs, stamps.tolist(), strict=True):
+                self._check_scan(topic, msgtype, raw, t, stamp)
+            return None
+        if role not in ("odom", "ground_truth", "imu"):
+            return None
+        bad: list[tuple[int, float]] = []
+        keep = np.ones(len(msgs), dtype=bool)
+        for i, ((t, raw), stamp) in enumerate(zip(msgs, stamps.tolist(), strict=True)):
+            norm = self._quaternion_norm(role, topic, msgtype, raw, t)
+            if norm is not None and not abs(norm - 1.0) <= lim.quaternion_tolerance:
+                keep[i] = False
+                bad.append((stamp, norm))
+        if not bad:
+            return None
+        what = "pose orientation" if role != "imu" else "orientation"
+        if not keep.any():
+            raise LogError(
+                f"{name}: {topic} at stamp {bad[0][0]} ns: every message's {what} quaternion"
+                f" has a norm off 1 by more than {lim.quaternion_tolerance:g}"
+                f" (first: {bad[0][1]:.6g})"
+            )
+        warnings.append(
+            f"{topic}: {len(bad)} of {len(msgs)} messages dropped: {what} quaternion norm off 1"
+            f" by more than {lim.quaternion_tolerance:g} (first at stamp {bad[0][0]} ns:"
+            f" {bad[0][1]:.6g})"
+        )
+        return keep
+
+    def _quaternion_norm(
+        self, role: str, topic: str, msgtype: str, raw: memoryview | bytes, t: int
+    ) -> float | None:
+        """The norm of a message's quaternion; None where it carries none (IMU cov[0] = −1)."""
+        try:
+            if rt.is_cdr_le(raw):
+                if role == "imu":
+                    q, cov0 = rt.imu_orientation(raw)
+                    if cov0 == -1.0:
+                        return None
+                else:
+                    q = rt.odometry_quaternion(raw)
+            else:
+                msg = self._decode(topic, msgtype, raw, t)
+                o = msg.orientation if role == "imu" else msg.pose.pose.orientation
+                if role == "imu" and float(msg.orientation_covariance[0]) == -1.0:
+                    return None
+                q = (o.x, o.y, o.z, o.w)
+        except (struct.error, ValueError, IndexError):
+            return None  # a payload too short: the decoder reports it when it gets there
+        return math.sqrt(sum(v * v for v in q)) if all(math.isfinite(v) for v in q) else math.nan
+
+    def _check_scan(
+        self, topic: str, msgtype: str, raw: memoryview | bytes, t: int, stamp: int
+    ) -> None:
+        """angle_increment positive and finite; angle_max that of the last ray."""
+        name, lim = str(self.path), self.limits
+        try:
+            if rt.is_cdr_le(raw):
+                a_min, a_max, inc, n = rt.scan_geometry(raw)
+            else:
+                msg = self._decode(topic, msgtype, raw, t)
+                a_min, a_max = float(msg.angle_min), float(msg.angle_max)
+                inc, n = float(msg.angle_increment), len(msg.ranges)
+        except (struct.error, ValueError, IndexError):
+            return  # a payload too short: the decoder reports it when it gets there
+        where = f"{name}: {topic} at stamp {stamp} ns"
+        for field_name, v in (("angle_min", a_min), ("angle_max", a_max)):
+            if not math.isfinite(v):
+                raise LogError(f"{where}: {field_name} is {v}")
+        if n < 2:
+            return
+        if not (math.isfinite(inc) and inc > 0):
+            raise LogError(f"{where}: angle_increment is {inc:.6g} (must be positive and finite)")
+        last = a_min + (n - 1) * inc
+        if not abs(last - a_max) <= abs(inc) + lim.scan_angle_tolerance_rad:
+            raise LogError(
+                f"{where}: angle_max is {a_max:.6g} rad but angle_min + (n−1)·angle_increment"
+                f" is {last:.6g} rad (n = {n}): inconsistent scan geometry"
+            )
+
     def _decode(self, topic: str, msgtype: str, raw: memoryview | bytes, stamp: int) -> Any:
         try:
             return rt.deserialize(raw, msgtype)
@@ -996,11 +1136,17 @@ class LogReader:
     def _mount(self, tf_msgs: list[Any], warnings: list[str]) -> Mount | None:
         if not tf_msgs:
             return None
-        tree = rt.transforms_from_tf(tf_msgs)
+        try:
+            tree = rt.transforms_from_tf(tf_msgs, self.limits.quaternion_tolerance)
+        except LogError as e:
+            raise LogError(f"{self.path}: {self.topics.tf_static}: {e}") from None
         odom, scan = self._first("odom"), self._first("scan")
         base = (odom.child_frame_id if odom is not None else "") or "base_link"
         laser = (scan.header.frame_id if scan is not None else "") or "laser"
-        mount = rt.mount_from_tf(tree, base, laser)
+        try:
+            mount = rt.mount_from_tf(tree, base, laser)
+        except LogError as e:
+            raise LogError(f"{self.path}: {e}") from None
         if mount is None:
             warnings.append(
                 f"{self.topics.tf_static}: no transform chain {base} → {laser}"

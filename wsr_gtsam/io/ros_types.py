@@ -406,16 +406,26 @@ def _invert(a: Transform) -> Transform:
     return conj, -_qrot(conj, a[1])
 
 
-def transforms_from_tf(msgs: Iterable[Any]) -> dict[str, tuple[str, Transform]]:
-    """child frame → (parent frame, transform parent→child) from TFMessages; later wins."""
+def transforms_from_tf(
+    msgs: Iterable[Any], tolerance: float = 1e-3
+) -> dict[str, tuple[str, Transform]]:
+    """child frame → (parent frame, transform parent→child) from TFMessages; later wins.
+
+    A rotation whose norm is off 1 by more than ``tolerance`` is an error: normalising
+    it would silently turn a damaged mount into a wrong one.
+    """
     out: dict[str, tuple[str, Transform]] = {}
     for msg in msgs:
         for tf in msg.transforms:
             r, t = tf.transform.rotation, tf.transform.translation
             q = np.array([r.x, r.y, r.z, r.w], dtype=np.float64)
             norm = float(np.linalg.norm(q))
-            if not math.isfinite(norm) or norm < 1e-9:
-                raise LogError(f"tf {tf.header.frame_id} → {tf.child_frame_id}: invalid quaternion")
+            if not math.isfinite(norm) or not abs(norm - 1.0) <= tolerance:
+                raise LogError(
+                    f"tf {tf.header.frame_id} → {tf.child_frame_id} at stamp"
+                    f" {_stamp(tf.header)} ns: rotation quaternion has norm {norm:.6g}"
+                    f" (must be 1 within {tolerance:g})"
+                )
             out[str(tf.child_frame_id).lstrip("/")] = (
                 str(tf.header.frame_id).lstrip("/"),
                 (q / norm, np.array([t.x, t.y, t.z], dtype=np.float64)),
@@ -509,6 +519,31 @@ def _odometry_fields(raw: bytes | memoryview) -> tuple[int, tuple[float, ...], f
     lin_x, _, _, _, _, ang_z = _D6_LE.unpack_from(raw, tw)
     _check_end(raw, tw + 48 + 36 * 8)
     return stamp, pose, lin_x, ang_z
+
+
+def odometry_quaternion(raw: bytes | memoryview) -> tuple[float, float, float, float]:
+    """The pose orientation (x, y, z, w) of a little-endian CDR Odometry payload."""
+    _stamp, p, _v, _w = _odometry_fields(raw)
+    return p[3], p[4], p[5], p[6]
+
+
+def imu_orientation(raw: bytes | memoryview) -> tuple[tuple[float, float, float, float], float]:
+    """Orientation (x, y, z, w) and its covariance[0] (−1: none) of a LE CDR Imu payload."""
+    _stamp, pos = _after_header(raw)
+    pos = _align(pos, 8)
+    q = struct.unpack_from("<4d", raw, pos)
+    (cov0,) = struct.unpack_from("<d", raw, pos + 32)
+    return (q[0], q[1], q[2], q[3]), cov0
+
+
+def scan_geometry(raw: bytes | memoryview) -> tuple[float, float, float, int]:
+    """(angle_min, angle_max, angle_increment, ray count) of a LE CDR LaserScan payload."""
+    _stamp, pos = _after_header(raw)
+    pos = _align(pos, 4)
+    a_min, a_max, a_inc = struct.unpack_from("<3f", raw, pos)
+    at = _align(pos + 28, 4)
+    (n,) = _U32_LE.unpack_from(raw, at)
+    return a_min, a_max, a_inc, n
 
 
 def _fast_odometry(raw: bytes | memoryview, _log_stamp: int) -> Odometry:
