@@ -268,7 +268,9 @@ class InputConfig:
     quaternion whose norm is off 1 by more than ``quaternion_tolerance`` is a
     dropped message (odometry, IMU with an orientation) or an error (tf). A scan
     whose ``angle_max`` differs from ``angle_min + (n−1)·angle_increment`` by
-    more than one increment plus ``scan_angle_tolerance_rad`` is an error.
+    more than one increment plus ``scan_angle_tolerance_rad`` is an error. A
+    header stamp off its recording time by more than ``max_stamp_skew_s`` beyond
+    the topic's usual offset (where the log times are usable) is a dropped message.
     """
 
     max_speed_mps: float = 5.0  # m/s, |v| and the pose step over Δt
@@ -277,6 +279,9 @@ class InputConfig:
     quaternion_tolerance: float = 1e-3  # |‖q‖ − 1| allowed
     scan_angle_tolerance_rad: float = 1e-3  # rad, beyond one increment of slack
     max_rejected_in_a_row: int = 100  # consecutive impossible odometry steps: an error
+    # s: a header stamp this far from its message's recording time (MCAP log time),
+    # relative to the topic's median offset, is misplaced: dropped, counted
+    max_stamp_skew_s: float = 2.0
 
 
 @dataclass(frozen=True)

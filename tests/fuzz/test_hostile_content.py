@@ -116,6 +116,24 @@ def test_absurd_odometry_is_dropped_and_counted(fuzz_base: fz.Base, tmp_path: Pa
         assert err < 0.010
 
 
+@pytest.mark.parametrize("every", [3, 10])
+def test_misplaced_stamps_are_dropped_not_resorted(
+    fuzz_base: fz.Base, tmp_path: Path, every: int
+) -> None:
+    """Header stamps 5 s before their recording time: re-sorting them would put scans,
+    gyro and odometry at the wrong time; they are dropped, counted, the window stays."""
+    p = _case(fuzz_base, tmp_path, f"back{every}", fz._backwards(every))
+    r = optimize_log(p, preset("default"))
+    total = LogReader(fuzz_base.path).summary().topics
+    for topic in ("/odom", "/scan", "/imu"):
+        n = total[topic].count
+        assert any(
+            w.startswith(f"{topic}: {n // every} of {n} messages dropped") for w in r.warnings
+        )
+    assert r.stages["optimized"].shape is not None
+    assert fz._window_error_of(r.stages["optimized"].shape, fuzz_base.corners) < 0.010
+
+
 def test_odometry_that_jumps_and_stays_is_an_error(fuzz_base: fz.Base, tmp_path: Path) -> None:
     def jump(topic: str, msg: object, t: int, i: int) -> list[tuple[object, int]]:
         if topic == "/odom" and i >= 200:

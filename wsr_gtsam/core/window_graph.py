@@ -401,6 +401,9 @@ def odometry_edges(
     return edges
 
 
+_BLIND_GYRO_SIGMA_RAD = 1e3  # the gyro term of an edge the gyro did not see: no information
+
+
 @dataclass(frozen=True)
 class GyroData:
     """Integrated gyro per keyframe edge and the stationary bias estimate."""
@@ -414,6 +417,8 @@ class GyroData:
     # across a time gap, whose empty segments get no variable (memory does not grow
     # with a gap); None: all 1
     steps: IntArray | None = None
+    # (N−1,) edges the gyro did not see (a gap in its samples): no gyro term; None: none
+    blind: npt.NDArray[np.bool_] | None = None
 
 
 def gyro_data(
@@ -429,8 +434,13 @@ def gyro_data(
     still_speed: float = 1e-3,
     still_rate: float = 2e-3,
     min_still_samples: int = 20,
+    max_gap_s: float = math.inf,
 ) -> GyroData:
     """Integrate the yaw rate between keyframes; bias from stationary periods.
+
+    An edge that overlaps a gap of more than ``max_gap_s`` between gyro samples (data
+    lost) is *blind*: its turn is taken from the wheel odometry, for the initial
+    guess only, and its gyro term carries no information (``blind``).
 
     A sample is stationary when the wheel odometry is still (speed and turn rate
     below ``still_speed``/``still_rate``) and the last command (if given) is zero:
@@ -451,6 +461,15 @@ def gyro_data(
     ang = np.interp(tk, ti, cum)
     turn = np.diff(ang)
     dt = np.diff(tk)
+    blind = None
+    holes = np.flatnonzero(np.diff(it) > max_gap_s * 1e9)
+    if len(holes):
+        blind = np.zeros(len(turn), dtype=bool)
+        for h in holes:
+            blind |= (ks[:-1] < it[h + 1]) & (ks[1:] > it[h])
+        o_t = np.asarray(odom_stamps_ns, dtype=np.int64)
+        o_th = np.unwrap(np.asarray(odom_poses, dtype=float)[:, 2])
+        turn = np.where(blind, np.diff(np.interp(ks, o_t, o_th)), turn)
     raw_seg = np.floor((tk[:-1] - tk[0]) / max(segment_s, 1e-9)).astype(np.int64)
     # one bias variable per segment that holds a keyframe edge (dense indices)
     occupied, seg = np.unique(raw_seg, return_inverse=True)
@@ -485,7 +504,7 @@ def gyro_data(
         vals = w[s0:s1]
         sigma = max(float(np.std(vals)) / np.sqrt(len(vals)), 1e-5)
         priors.append((sg, float(np.mean(vals)), sigma))
-    return GyroData(turn, dt, seg, n_seg, priors, steps)
+    return GyroData(turn, dt, seg, n_seg, priors, steps, blind)
 
 
 @dataclass(frozen=True)
@@ -1207,6 +1226,7 @@ def solve_window_graph(
             segment_s=wc.bias_segment_s,
             command_stamps_ns=problem.command_stamps_ns,
             command_vw=problem.command_vw,
+            max_gap_s=config.ekf.max_gap_s,
         )
 
     poses0 = np.asarray(problem.key_poses, dtype=float)
@@ -1603,6 +1623,8 @@ def odometry_terms(
         gy = None
         if gyro is not None:
             sig.append(np.sqrt(wc.gyro_noise_rad_per_sqrt_s**2 * gyro.dt[a] + wc.gyro_floor_rad**2))
+            if gyro.blind is not None and gyro.blind[a]:
+                sig[-1] = _BLIND_GYRO_SIGMA_RAD
             gy = (float(gyro.turn[a]), float(gyro.dt[a]), int(gyro.segment[a]))
         out.append((e, np.array(sig), gy))
     return out

@@ -878,6 +878,11 @@ class LogReader:
                         raise LogError(f"{name}: corrupt {msgtype} message on {topic}") from None
                     arr = np.asarray(st, dtype=np.int64)
                     self._check_stamps(topic, arr)
+                    keep = self._check_skew(topic, msgs, arr, warnings)
+                    if keep is not None:
+                        msgs = [m for m, k in zip(msgs, keep, strict=True) if k]
+                        arr = arr[keep]
+                        st = arr.tolist()
                     keep = self._check_content(role, topic, msgtype, msgs, arr, warnings)
                     if keep is not None:
                         msgs = [m for m, k in zip(msgs, keep, strict=True) if k]
@@ -1012,6 +1017,39 @@ class LogReader:
                     f" {d[i] / 1e9:+.6g} s from the message before (more than"
                     f" input.max_gap_s = {lim.max_gap_s:g} s)"
                 )
+
+    def _check_skew(
+        self,
+        topic: str,
+        msgs: list[tuple[int, memoryview | bytes]],
+        arr: np.ndarray,
+        warnings: list[str],
+    ) -> np.ndarray | None:
+        """Drop messages whose header stamp is far off their recording time (log time).
+
+        Used only where the log times are usable: non-decreasing in file order and
+        spanning time. The usual offset (the topic's median of stamp − log time) may be
+        anything (a sensor clock); a message beyond ``max_stamp_skew_s`` of it is
+        misplaced in time — re-sorting it would put its data at the wrong pose.
+        """
+        if len(msgs) < 3:
+            return None
+        logt = np.fromiter((t for t, _ in msgs), dtype=np.int64, count=len(msgs))
+        if np.any(np.diff(logt) < 0) or logt[-1] == logt[0]:
+            return None
+        off = arr - logt
+        med = int(np.percentile(off, 50, method="lower"))  # an offset that occurs
+        bad = np.abs(off - med) > self.limits.max_stamp_skew_s * 1e9
+        n = int(np.count_nonzero(bad))
+        if not n:
+            return None
+        i = int(np.flatnonzero(bad)[0])
+        warnings.append(
+            f"{topic}: {n} of {len(msgs)} messages dropped: header stamp more than"
+            f" input.max_stamp_skew_s = {self.limits.max_stamp_skew_s:g} s off their recording"
+            f" time (first at stamp {int(arr[i])} ns, {(off[i] - med) / 1e9:+.6g} s)"
+        )
+        return np.asarray(~bad)
 
     def _check_clocks(self) -> None:
         """Streams on clocks too far apart to be one recording (the merged stamps' gaps)."""
