@@ -17,8 +17,9 @@ timeout and is classified (:data:`OUTCOMES`): ``ok``, ``clean error`` (rc 1, one
 ``several lines``, ``traceback``, ``signal``, ``hang``, ``partial output`` or ``wrong
 window`` (rc 0 with the optimised window more than 10 mm from the simulator's truth).
 
-``python -m benchmarks.fuzz [--cases 1000] [--jobs 2] [--code DIR]`` writes
-``benchmarks/results/fuzz.md``; ``--code`` runs another checkout's ``wsr_gtsam``.
+``python -m benchmarks.fuzz [--cases 1000] [--jobs 2] [--mode fork|exec] [--code DIR]``
+writes ``benchmarks/results/fuzz.md``; ``--mode exec --code DIR`` runs another
+checkout's ``wsr_gtsam`` in fresh interpreters.
 The test suite imports :func:`make_base`, :func:`make_cases` and :func:`run_cases`
 for its fixed sample.
 """
@@ -274,15 +275,20 @@ def rewrite(data: bytes, fn: MsgFn, *, drop_truth: bool = False) -> bytes:
             channels[channel.id] = w.register_channel(
                 channel.topic, channel.message_encoding, schemas[schema.id]
             )
-        msg = rt.deserialize(message.data, schema.name)
         i = counts[channel.topic]
         counts[channel.topic] += 1
-        got = fn(channel.topic, msg, message.log_time, i)
-        for m, t in got or ():
-            w.add_message(
-                channels[channel.id], log_time=max(0, t), data=rt.serialize(m, schema.name),
-                publish_time=max(0, t),
-            )  # fmt: skip
+        only = getattr(fn, "only", None)
+        raw: list[tuple[bytes, int]] | None
+        if getattr(fn, "raw", False):  # works on the CDR bytes: nothing to decode
+            raw = fn(channel.topic, (schema.name, bytes(message.data)), message.log_time, i)
+        elif only is not None and only not in channel.topic:
+            raw = [(message.data, message.log_time)]  # untouched: no decoding
+        else:
+            msg = rt.deserialize(message.data, schema.name)
+            got = fn(channel.topic, msg, message.log_time, i)
+            raw = [(rt.serialize(m, schema.name), t) for m, t in got or ()]
+        for d, t in raw or ():
+            w.add_message(channels[channel.id], log_time=max(0, t), data=d, publish_time=max(0, t))
     if not drop_truth:
         for md in reader.iter_metadata():
             w.add_metadata(md.name, dict(md.metadata))
@@ -290,22 +296,33 @@ def rewrite(data: bytes, fn: MsgFn, *, drop_truth: bool = False) -> bytes:
     return out.getvalue()
 
 
-def _header_of(msg: Any) -> Any | None:
-    h = getattr(msg, "header", None)
-    return h if h is not None and hasattr(h, "stamp") else None
+def _raw(fn: Callable[..., Any]) -> Any:
+    fn.raw = True  # type: ignore[attr-defined]
+    return fn
+
+
+def _stamp_sec(item: tuple[str, bytes]) -> int | None:
+    """The header seconds of a raw CDR message (None: the type has no header)."""
+    from wsr_gtsam.io.ros_types import HEADER_TYPES
+
+    name, data = item
+    return int.from_bytes(data[4:8], "little", signed=True) if name in HEADER_TYPES else None
+
+
+def _with_sec(data: bytes, sec: int) -> bytes:
+    return data[:4] + int(sec).to_bytes(4, "little", signed=True) + data[8:]
 
 
 def _shift_stamps(offset_s: int, *, wrap: bool) -> MsgFn:
-    def f(topic: str, msg: Any, t: int, i: int) -> list[tuple[Any, int]]:
-        h = _header_of(msg)
-        if h is None:
-            for tf in getattr(msg, "transforms", ()):
-                tf.header.stamp.sec = _sec(tf.header.stamp.sec + offset_s, wrap)
-            return [(msg, t)]
-        h.stamp.sec = _sec(int(h.stamp.sec) + offset_s, wrap)
-        return [(msg, (int(h.stamp.sec) % 2**32) * 10**9 + int(h.stamp.nanosec))]
+    def f(topic: str, item: tuple[str, bytes], t: int, i: int) -> list[tuple[bytes, int]]:
+        sec, data = _stamp_sec(item), item[1]
+        if sec is None:
+            return [(data, t + offset_s * 10**9)]
+        new = _sec(sec + offset_s, wrap)
+        nsec = int.from_bytes(data[8:12], "little")
+        return [(_with_sec(data, new), (new % 2**32) * 10**9 + nsec)]
 
-    return f
+    return _raw(f)  # type: ignore[no-any-return]
 
 
 def _sec(s: int, wrap: bool) -> int:
@@ -318,10 +335,11 @@ def _on(
     rng = random.Random(seed)
 
     def f(topic: str, msg: Any, t: int, i: int) -> list[tuple[Any, int]]:
-        if topic_part in topic and i % every == every - 1 if every > 1 else topic_part in topic:
+        if topic_part in topic and (every <= 1 or i % every == every - 1):
             change(msg, rng)
         return [(msg, t)]
 
+    f.only = topic_part  # type: ignore[attr-defined]
     return f
 
 
@@ -391,40 +409,42 @@ def _nan_pose(msg: Any, rng: random.Random) -> None:
 
 
 def _backwards(every: int) -> MsgFn:
-    def f(topic: str, msg: Any, t: int, i: int) -> list[tuple[Any, int]]:
-        h = _header_of(msg)
-        if h is not None and i % every == every - 1:
-            h.stamp.sec = max(0, int(h.stamp.sec) - 5)
-        return [(msg, t)]
+    def f(topic: str, item: tuple[str, bytes], t: int, i: int) -> list[tuple[bytes, int]]:
+        sec = _stamp_sec(item)
+        if sec is not None and i % every == every - 1:
+            return [(_with_sec(item[1], max(0, sec - 5)), t)]
+        return [(item[1], t)]
 
-    return f
+    return _raw(f)  # type: ignore[no-any-return]
 
 
 def _gap(seconds: int) -> MsgFn:
     first: list[int] = []
 
-    def f(topic: str, msg: Any, t: int, i: int) -> list[tuple[Any, int]]:
+    def f(topic: str, item: tuple[str, bytes], t: int, i: int) -> list[tuple[bytes, int]]:
         if not first:
             first.append(t)
         if t < first[0] + 10 * 10**9:
-            return [(msg, t)]
-        h = _header_of(msg)
-        if h is not None:
-            h.stamp.sec = min(int(h.stamp.sec) + seconds, 2**31 - 1)
-        return [(msg, t + seconds * 10**9)]
+            return [(item[1], t)]
+        sec = _stamp_sec(item)
+        data = item[1] if sec is None else _with_sec(item[1], min(sec + seconds, 2**31 - 1))
+        return [(data, t + seconds * 10**9)]
 
-    return f
+    return _raw(f)  # type: ignore[no-any-return]
 
 
 def _drop(topic_part: str) -> MsgFn:
-    def f(topic: str, msg: Any, t: int, i: int) -> list[tuple[Any, int]] | None:
-        return None if topic_part in topic else [(msg, t)]
+    def f(topic: str, item: tuple[str, bytes], t: int, i: int) -> list[tuple[bytes, int]] | None:
+        return None if topic_part in topic else [(item[1], t)]
 
-    return f
+    return _raw(f)  # type: ignore[no-any-return]
 
 
-def _duplicate_messages(topic: str, msg: Any, t: int, i: int) -> list[tuple[Any, int]]:
-    return [(msg, t), (msg, t)] if i % 7 == 0 else [(msg, t)]
+@_raw
+def _duplicate_messages(
+    topic: str, item: tuple[str, bytes], t: int, i: int
+) -> list[tuple[bytes, int]]:
+    return [(item[1], t), (item[1], t)] if i % 7 == 0 else [(item[1], t)]
 
 
 def semantic_mutations(seed: int) -> dict[str, MsgFn]:
@@ -581,38 +601,110 @@ def classify(
     return Outcome(case, "ok", rc, seconds, first, detail)
 
 
-def run_case(
-    case: Case,
-    work: Path,
-    truth: tuple[tuple[float, float], ...],
-    *,
-    code: Path = ROOT,
-    timeout_s: float = TIMEOUT_S,
-) -> Outcome:
-    """``wsr optimize`` on one case in a subprocess (killed after ``timeout_s``), classified."""
-    out_dir = work / f"out{case.index:05d}"
-    shutil.rmtree(out_dir, ignore_errors=True)
-    env = dict(os.environ, PYTHONPATH=str(code), COLUMNS="1000", NO_COLOR="1")
-    cmd = [
-        sys.executable, "-m", "wsr_gtsam.cli", "optimize", str(case.path),
-        "--out", str(out_dir), "--no-report", "--preset", case.preset,
-    ]  # fmt: skip
-    t0 = time.perf_counter()
-    proc = subprocess.Popen(
-        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, cwd=work,
-        start_new_session=True,
-    )  # fmt: skip
+_PRELOAD = [
+    "wsr_gtsam.cli",
+    "wsr_gtsam.pipeline",
+    "wsr_gtsam.io.log",
+    "wsr_gtsam.io.results",
+    "wsr_gtsam.core.estimator",
+    "wsr_gtsam.core.window_graph",
+    "wsr_gtsam.core.shape",
+    "wsr_gtsam.core.frames",
+    "jsonschema",
+]
+
+
+def _cli_child(argv: list[str], err_path: str, cwd: str) -> None:
+    """A forked child: ``wsr ARGV`` with stderr to ``err_path``, exiting as ``wsr`` would."""
+    import traceback
+
+    os.chdir(cwd)
+    os.environ.update(COLUMNS="1000", NO_COLOR="1")
+    fd = os.open(err_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    os.dup2(fd, 2)
+    os.dup2(os.open(os.devnull, os.O_WRONLY), 1)
+    code = 0
     try:
-        _, err = proc.communicate(timeout=timeout_s)
-        rc: int | None = proc.returncode
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, 9)
-        _, err = proc.communicate()
-        rc = None
-    seconds = time.perf_counter() - t0
-    outcome = classify(case, rc, err.decode("utf-8", "replace"), out_dir, truth, seconds)
-    shutil.rmtree(out_dir, ignore_errors=True)
-    return outcome
+        from wsr_gtsam.cli import app
+
+        app(args=argv, prog_name="wsr")
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+    except BaseException:  # what the interpreter does with an uncaught exception
+        traceback.print_exc()
+        code = 1
+    sys.stderr.flush()
+    os._exit(code)
+
+
+class Runner:
+    """Runs ``wsr optimize`` on cases, each in its own process, killed after a timeout.
+
+    ``fork`` (the default) forks every case from a server process that has imported
+    the package once (multiprocessing's forkserver): the same CLI entry point as the
+    ``wsr`` command, without paying the imports for each case. ``exec`` starts a fresh
+    interpreter per case (``python -m wsr_gtsam.cli``), with ``code`` as its
+    ``PYTHONPATH`` (to run another checkout).
+    """
+
+    def __init__(self, mode: str = "fork", code: Path = ROOT, timeout_s: float = TIMEOUT_S):
+        if mode not in ("fork", "exec"):
+            raise ValueError(f"mode: fork or exec, not {mode!r}")
+        self.mode, self.code, self.timeout_s = mode, code, timeout_s
+        self._ctx: Any = None
+        if mode == "fork":
+            import multiprocessing as mp
+
+            self._ctx = mp.get_context("forkserver")
+            self._ctx.set_forkserver_preload(_PRELOAD)
+
+    def _argv(self, case: Case, out_dir: Path) -> list[str]:
+        return [
+            "optimize", str(case.path), "--out", str(out_dir), "--no-report",
+            "--preset", case.preset,
+        ]  # fmt: skip
+
+    def run(self, case: Case, work: Path, truth: tuple[tuple[float, float], ...]) -> Outcome:
+        """One case, classified."""
+        out_dir = work / f"out{case.index:05d}"
+        err_path = work / f"err{case.index:05d}.txt"
+        shutil.rmtree(out_dir, ignore_errors=True)
+        t0 = time.perf_counter()
+        if self.mode == "fork":
+            rc = self._fork(self._argv(case, out_dir), err_path, work)
+        else:
+            rc = self._exec(self._argv(case, out_dir), err_path, work)
+        seconds = time.perf_counter() - t0
+        err = err_path.read_text("utf-8", "replace") if err_path.exists() else ""
+        outcome = classify(case, rc, err, out_dir, truth, seconds)
+        shutil.rmtree(out_dir, ignore_errors=True)
+        err_path.unlink(missing_ok=True)
+        return outcome
+
+    def _fork(self, argv: list[str], err_path: Path, work: Path) -> int | None:
+        p = self._ctx.Process(target=_cli_child, args=(argv, str(err_path), str(work)))
+        p.start()
+        p.join(self.timeout_s)
+        if p.is_alive():
+            p.kill()
+            p.join()
+            return None
+        return int(p.exitcode)
+
+    def _exec(self, argv: list[str], err_path: Path, work: Path) -> int | None:
+        env = dict(os.environ, PYTHONPATH=str(self.code), COLUMNS="1000", NO_COLOR="1")
+        cmd = [sys.executable, "-m", "wsr_gtsam.cli", *argv]
+        with err_path.open("wb") as err:
+            proc = subprocess.Popen(
+                cmd, stdout=subprocess.DEVNULL, stderr=err, env=env, cwd=work,
+                start_new_session=True,
+            )  # fmt: skip
+            try:
+                return proc.wait(timeout=self.timeout_s)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, 9)
+                proc.wait()
+                return None
 
 
 def run_cases(
@@ -621,14 +713,12 @@ def run_cases(
     truth: tuple[tuple[float, float], ...],
     *,
     jobs: int = 2,
-    code: Path = ROOT,
-    timeout_s: float = TIMEOUT_S,
+    runner: Runner | None = None,
 ) -> Iterator[Outcome]:
     """Run the cases ``jobs`` at a time; yields outcomes in case order."""
+    r = runner if runner is not None else Runner()
     with ThreadPoolExecutor(max_workers=jobs) as pool:
-        yield from pool.map(
-            lambda c: run_case(c, work, truth, code=code, timeout_s=timeout_s), cases
-        )
+        yield from pool.map(lambda c: r.run(c, work, truth), cases)
 
 
 # --- the campaign --------------------------------------------------------------------------
@@ -676,6 +766,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--timeout", type=float, default=TIMEOUT_S)
     ap.add_argument("--code", type=Path, default=ROOT, help="checkout whose wsr_gtsam runs")
+    ap.add_argument("--mode", choices=("fork", "exec"), default="fork", help="see Runner")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
@@ -684,9 +775,8 @@ def main(argv: list[str] | None = None) -> int:
         base = make_base(work / "base")
         cases = make_cases(base, work / "cases", args.cases, seed=args.seed)
         outcomes: list[Outcome] = []
-        for o in run_cases(
-            cases, work, base.corners, jobs=args.jobs, code=args.code, timeout_s=args.timeout
-        ):
+        runner = Runner(args.mode, code=args.code, timeout_s=args.timeout)
+        for o in run_cases(cases, work, base.corners, jobs=args.jobs, runner=runner):
             outcomes.append(o)
             if o.outcome in BAD or o.outcome in ("several lines", "error without the file"):
                 print(f"{o.case.index} {o.case.kind}: {o.outcome} {o.detail} {o.error_line}")
@@ -701,7 +791,8 @@ def main(argv: list[str] | None = None) -> int:
             f" ({sum(o.case.family == 'byte' for o in outcomes)} byte-level,"
             f" {sum(o.case.family == 'semantic' for o in outcomes)} semantic) of a one-lap"
             " 0.5 × 0.5 m simulated log, each run as `wsr optimize CASE --out DIR --no-report`"
-            f" in a subprocess killed after {args.timeout:.0f} s; {wall / 60:.1f} min wall.",
+            f" in its own process ({args.mode}: see `Runner`) killed after {args.timeout:.0f} s;"
+            f" {wall / 60:.1f} min wall.",
             "",
             table(outcomes),
             "",

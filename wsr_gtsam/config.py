@@ -282,6 +282,9 @@ class InputConfig:
     # s: a header stamp this far from its message's recording time (MCAP log time),
     # relative to the topic's median offset, is misplaced: dropped, counted
     max_stamp_skew_s: float = 2.0
+    # s: a hole this long in the odometry where a damaged log lost data leaves too
+    # little to place the window by (a corner driven unseen): an error, not a guess
+    max_damage_hole_s: float = 4.0
 
 
 @dataclass(frozen=True)

@@ -140,6 +140,7 @@ def test_odometry_that_jumps_and_stays_is_an_error(fuzz_base: fz.Base, tmp_path:
             msg.pose.pose.position.x += 1e4  # type: ignore[attr-defined]
         return [(msg, t)]
 
+    jump.only = "/odom"  # type: ignore[attr-defined]  # decode just the odometry
     msg = _error(_case(fuzz_base, tmp_path, "jump", jump))
     assert "/odom message at stamp" in msg and "in a row" in msg
 
@@ -196,3 +197,31 @@ def test_repeated_warnings_are_one_line_per_kind(capsys: pytest.CaptureFixture[s
         " [×12]",
         "WARNING wsr_gtsam.test: something else",
     ]
+
+
+def _damage_chunks(base: fz.Base, tmp: Path, which: list[int]) -> Path:
+    from tests.io.test_log import _chunk_spans
+
+    data = bytearray(base.data)
+    spans = _chunk_spans(base.path)
+    for k in which:
+        a, b = spans[k]
+        data[(a + b) // 2] ^= 0x10
+    p = tmp / f"chunks{'_'.join(map(str, which))}.mcap"
+    p.write_bytes(bytes(data))
+    return p
+
+
+def test_one_damaged_chunk_is_recovered_with_a_warning(fuzz_base: fz.Base, tmp_path: Path) -> None:
+    p = _damage_chunks(fuzz_base, tmp_path, [4])
+    r = optimize_log(p, preset("default"))
+    w = r.warnings[0]
+    assert w.startswith(f"{p}: recovered from damage: 1 damaged chunk skipped")
+    assert " messages over " in w and " s of log time lost" in w
+    assert r.stages["optimized"].shape is not None
+    assert fz._window_error_of(r.stages["optimized"].shape, fuzz_base.corners) < 0.010
+
+
+def test_a_long_hole_from_damage_is_an_error(fuzz_base: fz.Base, tmp_path: Path) -> None:
+    msg = _error(_damage_chunks(fuzz_base, tmp_path, [1, 2]), "default")
+    assert "damaged: /odom has a hole of " in msg and "input.max_damage_hole_s" in msg

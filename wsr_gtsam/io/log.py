@@ -782,9 +782,9 @@ def _damage_report(fc: _FileContents) -> tuple[str, int, int, int]:
         return "", 0, 0, 0
     secs = ""
     if len(stamps) >= 2:
-        # the messages lost lie within these log times; their span is what was lost
-        lo, hi = min(stamps), max(stamps)
-        secs = f" over {(hi - lo) / 1e9:.2f} s of log time"
+        # each damaged piece loses the log time between its first and last message
+        total = sum(hi - lo for lo, hi in zip(stamps[::2], stamps[1::2], strict=False))
+        secs = f" over {total / 1e9:.2f} s of log time"
     return (
         f"{fc.name}: recovered from damage: {'; '.join(parts)}: {lost} messages{secs} lost",
         len(fc.losses),
@@ -915,6 +915,8 @@ class LogReader:
                 raise LogError(f"{name}: no messages on {topic} (topics present: {present}){cut}")
 
         self._check_clocks()
+        if any(fc.losses or fc.damaged_spans for fc in contents):
+            self._check_damage_hole()
         # Merge all streams by a stable sort: equal stamps keep the role order of
         # _STREAM_ROLES (the simulator's record order), then the order stored in the log.
         self._streams.sort(key=lambda x: _STREAM_ROLES.index(x[0]))
@@ -1050,6 +1052,22 @@ class LogReader:
             f" time (first at stamp {int(arr[i])} ns, {(off[i] - med) / 1e9:+.6g} s)"
         )
         return np.asarray(~bad)
+
+    def _check_damage_hole(self) -> None:
+        """After damage: the longest stretch without odometry must stay estimable."""
+        lim = self.limits
+        for role, topic, _, _, st in self._streams:
+            if role != "odom" or len(st) < 2:
+                continue
+            arr = np.sort(np.asarray(st, dtype=np.int64))
+            d = np.diff(arr)
+            i = int(np.argmax(d))
+            if d[i] > lim.max_damage_hole_s * 1e9:
+                raise LogError(
+                    f"{self.path}: damaged: {topic} has a hole of {d[i] / 1e9:.3g} s after stamp"
+                    f" {int(arr[i])} ns where data were lost (more than input.max_damage_hole_s"
+                    f" = {lim.max_damage_hole_s:g} s): too little left to place the window"
+                )
 
     def _check_clocks(self) -> None:
         """Streams on clocks too far apart to be one recording (the merged stamps' gaps)."""
