@@ -3,8 +3,9 @@
 One loop at ``rate_hz`` asks the controller (tele-op or a script) for a velocity,
 sends it, reads the wheel odometry, collects the scans the lidar thread has
 assembled and writes everything through :class:`~wsr_gtsam.io.log.LogWriter`.
-Chunks are flushed at least every ``flush_interval_s`` (≤ 1 s) so a power cut
-loses at most about that much. A device that goes away mid-recording is
+Chunks are short (32 KiB) and ended by a flush at least every ``flush_interval_s``
+(0.25 s by default, ≤ 1 s) so a power cut loses at most about that much; the
+file it leaves has no footer, which ``wsr repair`` adds. A device that goes away mid-recording is
 reconnected when it returns; the gap it left is logged as a warning (Python
 logging and a ``rcl_interfaces/msg/Log`` on ``/rosout`` in the log) and listed
 in the returned :class:`RecordingSummary`.
@@ -106,7 +107,7 @@ def record(
     mount: Mount | None = None,
     topics: TopicsConfig | None = None,
     rate_hz: float = 30.0,
-    flush_interval_s: float = 0.5,
+    flush_interval_s: float = 0.25,
     stop: threading.Event | None = None,
     clock: Clock | None = None,
 ) -> RecordingSummary:
@@ -145,7 +146,9 @@ def record(
             stack.enter_context(base)
         if lidar is not None:
             stack.enter_context(lidar)
-        writer = LogWriter(out, topics or TopicsConfig(), atomic=False, chunk_size=64 * 1024)
+        # Short chunks, each ended by a flush: a crash loses at most the last one, and
+        # `wsr repair` makes the footer-less file whole for any MCAP tool.
+        writer = LogWriter(out, topics or TopicsConfig(), atomic=False, chunk_size=32 * 1024)
         stack.callback(writer.close)  # closed before the devices, which close later (LIFO)
         start_ns = clock.time_ns()
         start_mono = clock.monotonic()

@@ -317,6 +317,26 @@ def live(
         out.print(line, highlight=False)
 
 
+@app.command()
+@_errors
+def repair(
+    log: Annotated[Path, typer.Argument(metavar="LOG", help="a damaged or footer-less .mcap")],
+    out_path: Annotated[
+        Path | None, typer.Option("--out", help="FIXED.mcap (default LOG.repaired.mcap)")
+    ] = None,
+) -> None:
+    """Write a complete MCAP (summary, footer) of what a damaged or cut-off log still holds."""
+    from wsr_gtsam.io.log import repair_log
+
+    r = repair_log(log, out_path)
+    state = "; ".join(r.problems) if r.problems else "the log was whole"
+    out.print(
+        f"wrote {r.path}: {r.messages} messages on {r.channels} channels ({state})",
+        highlight=False,
+        soft_wrap=True,
+    )
+
+
 def _mount_optional() -> None:
     """Commands whose modules may be absent in a partial install (drivers, live)."""
     try:

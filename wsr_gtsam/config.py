@@ -268,7 +268,8 @@ class InputConfig:
     quaternion whose norm is off 1 by more than ``quaternion_tolerance`` is a
     dropped message (odometry, IMU with an orientation) or an error (tf). A scan
     whose ``angle_max`` differs from ``angle_min + (n−1)·angle_increment`` by
-    more than one increment plus ``scan_angle_tolerance_rad`` is an error. A
+    more than one increment plus ``scan_angle_tolerance_rad``, or whose increment
+    is zero or not finite, is an error (a negative increment is a clockwise scan). A
     header stamp off its recording time by more than ``max_stamp_skew_s`` beyond
     the topic's usual offset (where the log times are usable) is a dropped message.
     """

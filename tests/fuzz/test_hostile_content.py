@@ -62,7 +62,7 @@ def test_gyro_bias_variables_do_not_grow_with_a_gap() -> None:
 @pytest.mark.parametrize(
     ("name", "change", "field"),
     [
-        ("negated", fz._negate_increment, "angle_increment is -"),
+        ("negated", fz._negate_increment, "inconsistent scan geometry"),
         ("zero", fz._increment(0.0), "angle_increment is 0"),
         ("nan", fz._increment(float("nan")), "angle_increment is nan"),
         ("angle_max", fz._angle_max, "angle_max is"),
@@ -116,7 +116,7 @@ def test_absurd_odometry_is_dropped_and_counted(fuzz_base: fz.Base, tmp_path: Pa
         assert err < 0.010
 
 
-@pytest.mark.parametrize("every", [3, 10])
+@pytest.mark.parametrize("every", [2, 3, 10])
 def test_misplaced_stamps_are_dropped_not_resorted(
     fuzz_base: fz.Base, tmp_path: Path, every: int
 ) -> None:

@@ -50,10 +50,12 @@ __all__ = [
     "LogReader",
     "LogSummary",
     "LogWriter",
+    "RepairResult",
     "TopicSummary",
     "path_msg",
     "pointcloud_msg",
     "polygon_msg",
+    "repair_log",
 ]
 
 log = logging.getLogger(__name__)
@@ -106,6 +108,8 @@ class _Conn:
     encoding: str
     schema: str | None
     messages: list[tuple[int, memoryview | bytes]] = field(default_factory=list)
+    schema_encoding: str = ""  # as recorded (for rewriting the channel unchanged)
+    schema_data: bytes = b""
 
 
 @dataclass
@@ -194,7 +198,7 @@ class _McapParser:
         if sid and sid not in self.schemas:
             raise _CorruptError(f"channel {topic} refers to schema {sid} not defined before it")
         text = data.decode("utf-8", "replace") if schema_enc in ("ros2msg", "") and data else None
-        conn = _Conn(topic=topic, msgtype=name, encoding=enc, schema=text)
+        conn = _Conn(topic, name, enc, text, schema_encoding=schema_enc, schema_data=data)
         self.channels[cid] = conn
         self.out.conns.append(conn)
         return conn
@@ -1040,7 +1044,9 @@ class LogReader:
         if np.any(np.diff(logt) < 0) or logt[-1] == logt[0]:
             return None
         off = arr - logt
-        med = int(np.percentile(off, 50, method="lower"))  # an offset that occurs
+        # The usual offset: a median that occurs, and on a tie the later stamps — a
+        # message is received after it is stamped, so extra delay is what misplaces.
+        med = int(np.percentile(off, 50, method="higher"))
         bad = np.abs(off - med) > self.limits.max_stamp_skew_s * 1e9
         n = int(np.count_nonzero(bad))
         if not n:
@@ -1149,7 +1155,7 @@ class LogReader:
     def _check_scan(
         self, topic: str, msgtype: str, raw: memoryview | bytes, t: int, stamp: int
     ) -> None:
-        """angle_increment positive and finite; angle_max that of the last ray."""
+        """angle_increment non-zero and finite; angle_max that of the last ray."""
         name, lim = str(self.path), self.limits
         try:
             if rt.is_cdr_le(raw):
@@ -1166,8 +1172,10 @@ class LogReader:
                 raise LogError(f"{where}: {field_name} is {v}")
         if n < 2:
             return
-        if not (math.isfinite(inc) and inc > 0):
-            raise LogError(f"{where}: angle_increment is {inc:.6g} (must be positive and finite)")
+        # A clockwise scanner (the RPLIDAR driver) writes a negative increment with
+        # angle_max below angle_min: consistent, so fine; zero or non-finite is not.
+        if not (math.isfinite(inc) and inc != 0):
+            raise LogError(f"{where}: angle_increment is {inc:.6g} (must be non-zero and finite)")
         last = a_min + (n - 1) * inc
         if not abs(last - a_max) <= abs(inc) + lim.scan_angle_tolerance_rad:
             raise LogError(
@@ -1477,3 +1485,89 @@ class LogWriter:
             self.close()
         else:
             self.abort()
+
+
+# --- repair ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RepairResult:
+    """What ``repair_log`` wrote: the new file, its message and channel counts, the damage."""
+
+    path: Path
+    messages: int
+    channels: int
+    metadata: int
+    problems: tuple[str, ...]  # what was wrong with the source (empty: it was whole)
+
+
+def repair_log(src: str | Path, dst: str | Path | None = None) -> RepairResult:
+    """Write a complete MCAP (chunks, summary, footer) of what a damaged one still holds.
+
+    Reads ``src`` as :class:`LogReader` does (a footer-less or cut file yields every
+    complete chunk and the start of the cut one; damaged chunks are skipped and counted;
+    broken framing is resynchronised) and writes every recovered schema, channel,
+    message (log-time order; publish time = log time) and metadata record to ``dst``
+    (default ``NAME.repaired.mcap`` beside ``src``) with the ``mcap`` writer, so any
+    MCAP tool reads it — a footer-less file gives mcap's own non-seeking reader nothing.
+    Written to a hidden temporary file and renamed: ``dst`` is whole or untouched.
+    """
+    source = Path(src)
+    target = Path(dst) if dst is not None else source.with_name(f"{source.stem}.repaired.mcap")
+    if not source.is_file():
+        raise LogError(f"{source}: no such file (repair takes one .mcap file)")
+    if target.resolve() == source.resolve():
+        raise LogError(f"{source}: the repaired copy must go to another file (--out)")
+    try:
+        data = source.read_bytes()
+    except OSError as e:
+        raise LogError(f"{source}: cannot read: {e.strerror}") from None
+    fc = _McapParser(str(source)).parse(data)
+    problems: list[str] = []
+    damage, _, _, _ = _damage_report(fc)
+    if damage:
+        problems.append(damage)
+    if fc.truncated:
+        problems.append(
+            f"{source}: truncated (no MCAP footer): {fc.lost_bytes} B of an incomplete record"
+            f" lost; {fc.recovered_partial} messages recovered from the cut chunk"
+        )
+    if fc.summary_damaged:
+        problems.append(f"{source}: summary section damaged (rebuilt)")
+    part = target.with_name(f".{target.name}.part")
+    try:
+        stream = part.open("wb")
+    except OSError as e:
+        raise LogError(f"{target}: cannot create: {e.strerror}") from None
+    n_msgs = 0
+    try:
+        with stream:
+            w = McapWriter(stream, chunk_size=256 * 1024, compression=CompressionType.ZSTD)
+            w.start(profile="ros2", library=_LIBRARY)
+            schema_ids: dict[tuple[str, str, bytes], int] = {}
+            order: list[tuple[int, int, int, memoryview | bytes]] = []
+            for i, conn in enumerate(fc.conns):
+                key = (conn.msgtype, conn.schema_encoding, conn.schema_data)
+                if key not in schema_ids:
+                    schema_ids[key] = (
+                        w.register_schema(conn.msgtype, conn.schema_encoding, conn.schema_data)
+                        if conn.msgtype
+                        else 0
+                    )
+                cid = w.register_channel(conn.topic, conn.encoding, schema_ids[key])
+                order += [(t, i, cid, raw) for t, raw in conn.messages]
+            order.sort(key=lambda m: (m[0], m[1]))
+            for t, _, cid, raw in order:
+                w.add_message(cid, log_time=t, data=bytes(raw), publish_time=t)
+            n_msgs = len(order)
+            for name, meta in fc.metadata:
+                w.add_metadata(name, meta)
+            w.finish()
+        part.replace(target)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            part.unlink()
+        raise
+    for p in problems:
+        log.warning("%s", p)
+    return RepairResult(target, n_msgs, len(fc.conns), len(fc.metadata), tuple(problems))
