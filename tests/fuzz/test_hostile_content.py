@@ -225,3 +225,19 @@ def test_one_damaged_chunk_is_recovered_with_a_warning(fuzz_base: fz.Base, tmp_p
 def test_a_long_hole_from_damage_is_an_error(fuzz_base: fz.Base, tmp_path: Path) -> None:
     msg = _error(_damage_chunks(fuzz_base, tmp_path, [1, 2]), "default")
     assert "damaged: /odom has a hole of " in msg and "input.max_damage_hole_s" in msg
+
+
+def test_stamps_on_a_faster_clock_are_not_taken_for_misplaced(
+    fuzz_base: fz.Base, tmp_path: Path
+) -> None:
+    """Simulated time at 1.5× the recorder's clock: the offsets drift by design."""
+    first: list[int] = []
+
+    def faster(topic: str, item: tuple[str, bytes], t: int, i: int) -> list[tuple[bytes, int]]:
+        first.append(t) if not first else None
+        return [(item[1], first[0] + round((t - first[0]) / 1.5))]  # log time runs slower
+
+    faster.raw = True  # type: ignore[attr-defined]
+    r = optimize_log(_case(fuzz_base, tmp_path, "fast", faster), preset("paper"))
+    assert not any("max_stamp_skew_s" in w for w in r.warnings)
+    assert r.estimate.stats["n_odom"] == LogReader(fuzz_base.path).summary().topics["/odom"].count

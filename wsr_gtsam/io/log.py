@@ -1033,10 +1033,11 @@ class LogReader:
     ) -> np.ndarray | None:
         """Drop messages whose header stamp is far off their recording time (log time).
 
-        Used only where the log times are usable: non-decreasing in file order and
-        spanning time. The usual offset (the topic's median of stamp − log time) may be
-        anything (a sensor clock); a message beyond ``max_stamp_skew_s`` of it is
-        misplaced in time — re-sorting it would put its data at the wrong pose.
+        Used only where the log times are usable: non-decreasing in file order,
+        spanning time, and at the stamps' rate. The usual offset (the topic's median
+        of stamp − log time) may be anything (a sensor clock); a message beyond
+        ``max_stamp_skew_s`` of it is misplaced in time — re-sorting it would put its
+        data at the wrong pose.
         """
         if len(msgs) < 3:
             return None
@@ -1050,6 +1051,11 @@ class LogReader:
         bad = np.abs(off - med) > self.limits.max_stamp_skew_s * 1e9
         n = int(np.count_nonzero(bad))
         if not n:
+            return None
+        # Stamps on a clock running at another rate than the recorder's (simulated time
+        # faster than real time) drift from the log times by design: no check then.
+        kt, ka = logt[~bad], arr[~bad]
+        if len(kt) < 2 or kt[-1] == kt[0] or abs((ka[-1] - ka[0]) / (kt[-1] - kt[0]) - 1) > 0.05:
             return None
         i = int(np.flatnonzero(bad)[0])
         warnings.append(
