@@ -5,10 +5,16 @@ reads those, a bare ``.mcap`` from any ROS 2 tool, or a rosbag2 directory
 (``metadata.yaml`` + ``.mcap`` files, or ``.db3`` via rosbags). Topics are those of
 :class:`~wsr_gtsam.config.TopicsConfig` (remappable); types as in DESIGN.md.
 
-Reading makes one non-seeking pass over each file with a small MCAP record parser of
-its own (the summary section is never needed), so a file cut off mid-recording still
-yields every complete chunk, plus the complete messages at the start of the cut chunk;
-:meth:`LogReader.summary` reports what was lost. Messages are decoded with the
+Reading makes one non-seeking pass over each file (the summary section is never
+needed), so a file cut off mid-recording still yields every complete chunk, plus the
+complete messages at the start of the cut chunk. Damage is recovered as ``mcap
+recover`` does: chunks are read and CRC-checked with the ``mcap`` package, a damaged
+one is skipped and its messages counted as lost, broken framing is crossed by a linear
+scan for the next intact chunk (:class:`_McapParser`); :meth:`LogReader.summary`
+reports what was lost. Content is checked at the scan against ``input`` limits
+(:class:`~wsr_gtsam.config.InputConfig`): wrapped or jumping stamps, inconsistent scan
+geometry and bad tf rotations are errors; quaternions off norm 1 and misplaced stamps
+are dropped and counted. :func:`repair_log` writes a whole MCAP of what is left. Messages are decoded with the
 ``rosbags`` CDR deserialiser only when :meth:`LogReader.records` yields them; sorting
 uses the header stamp read straight from the CDR bytes.
 
