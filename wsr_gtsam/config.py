@@ -286,6 +286,9 @@ class InputConfig:
     # s: a hole this long in the odometry where a damaged log lost data leaves too
     # little to place the window by (a corner driven unseen): an error, not a guess
     max_damage_hole_s: float = 4.0
+    # the share of a damaged log's messages lost with its damaged chunks beyond
+    # which what is left is too little to estimate from (an error)
+    max_damage_lost_fraction: float = 0.25
 
 
 @dataclass(frozen=True)

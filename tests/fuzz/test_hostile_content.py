@@ -241,3 +241,9 @@ def test_stamps_on_a_faster_clock_are_not_taken_for_misplaced(
     r = optimize_log(_case(fuzz_base, tmp_path, "fast", faster), preset("paper"))
     assert not any("max_stamp_skew_s" in w for w in r.warnings)
     assert r.estimate.stats["n_odom"] == LogReader(fuzz_base.path).summary().topics["/odom"].count
+
+
+def test_too_much_lost_to_damage_is_an_error(fuzz_base: fz.Base, tmp_path: Path) -> None:
+    """Four chunks of twelve lost, none adjacent: no long hole, but too little left."""
+    msg = _error(_damage_chunks(fuzz_base, tmp_path, [1, 3, 5, 7]), "default")
+    assert " messages lost (" in msg and "input.max_damage_lost_fraction" in msg

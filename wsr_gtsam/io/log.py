@@ -14,9 +14,10 @@ scan for the next intact chunk (:class:`_McapParser`); :meth:`LogReader.summary`
 reports what was lost. Content is checked at the scan against ``input`` limits
 (:class:`~wsr_gtsam.config.InputConfig`): wrapped or jumping stamps, inconsistent scan
 geometry and bad tf rotations are errors; quaternions off norm 1 and misplaced stamps
-are dropped and counted. :func:`repair_log` writes a whole MCAP of what is left. Messages are decoded with the
-``rosbags`` CDR deserialiser only when :meth:`LogReader.records` yields them; sorting
-uses the header stamp read straight from the CDR bytes.
+are dropped and counted. :func:`repair_log` writes a whole MCAP of what is left.
+Messages are decoded with the ``rosbags`` CDR deserialiser only when
+:meth:`LogReader.records` yields them; sorting uses the header stamp read straight
+from the CDR bytes.
 
 **Ground truth metadata.** A simulated log carries the true window as the MCAP
 metadata record named ``wsr.ground_truth``. MCAP metadata is a map of strings; its keys:
@@ -751,8 +752,9 @@ def _truth_from_metadata(name: str, meta: dict[str, str]) -> WindowTruth:
     )
 
 
-def _damage_report(fc: _FileContents) -> tuple[str, int, int, int]:
-    """One warning line for a file's damage (empty if none), chunks, bytes, messages lost."""
+def _damage_report(fc: _FileContents) -> tuple[str, int, int, int, int]:
+    """One warning line for a file's damage (empty if none), chunks, bytes, messages and
+    nanoseconds of log time lost."""
     parts: list[str] = []
     lost = 0
     stamps: list[int] = []
@@ -789,8 +791,9 @@ def _damage_report(fc: _FileContents) -> tuple[str, int, int, int]:
         lost += fc.orphans
         parts.append(f"{fc.orphans} messages on channels whose definition was lost")
     if not parts:
-        return "", 0, 0, 0
+        return "", 0, 0, 0, 0
     secs = ""
+    total = 0
     if len(stamps) >= 2:
         # each damaged piece loses the log time between its first and last message
         total = sum(hi - lo for lo, hi in zip(stamps[::2], stamps[1::2], strict=False))
@@ -800,6 +803,7 @@ def _damage_report(fc: _FileContents) -> tuple[str, int, int, int]:
         len(fc.losses),
         nbytes,
         lost,
+        total,
     )
 
 
@@ -977,7 +981,16 @@ class LogReader:
         for w in warnings[1 if truncated else 0 :]:
             log.info("%s: %s", name, w)
         damage = [_damage_report(fc) for fc in contents]
-        for text, _, _, _ in damage:
+        lost_n = sum(d[3] for d in damage)
+        kept_n = sum(len(c.messages) for fc in contents for c in fc.conns)
+        frac = lost_n / (lost_n + kept_n) if lost_n else 0.0
+        if frac > self.limits.max_damage_lost_fraction:
+            raise LogError(
+                f"{name}: damaged: {lost_n} of {lost_n + kept_n} messages lost ({frac:.0%};"
+                f" more than input.max_damage_lost_fraction ="
+                f" {self.limits.max_damage_lost_fraction:g}): too little left to estimate"
+            )
+        for text, *_ in damage:
             if text:
                 warnings.insert(0, text)
                 log.warning("%s", text)
@@ -1536,7 +1549,7 @@ def repair_log(src: str | Path, dst: str | Path | None = None) -> RepairResult:
         raise LogError(f"{source}: cannot read: {e.strerror}") from None
     fc = _McapParser(str(source)).parse(data)
     problems: list[str] = []
-    damage, _, _, _ = _damage_report(fc)
+    damage = _damage_report(fc)[0]
     if damage:
         problems.append(damage)
     if fc.truncated:
