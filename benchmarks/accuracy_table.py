@@ -1,4 +1,4 @@
-"""Issue 5's accuracy table: the ``default`` estimator over ≥ 10 fresh seeds of every window.
+"""The accuracy table: the ``default`` estimator over ≥ 10 fresh seeds of every window.
 
 For each scenario (rectangle sizes, the L-shape, one and three laps, both
 directions, an offset mount, the ``harsh`` preset) and seed: simulate, run the
@@ -221,7 +221,7 @@ def table(rows: Sequence[dict[str, Any]], seeds: Sequence[int]) -> str:
         lines += [
             "",
             "What keeps a run over, measured per seed: `benchmarks/results/harsh_limit.md` "
-            '(and the module docstring of `wsr_gtsam/core/window_graph.py`, "What limits").',
+            '(and `benchmarks/results/window_graph_notes.md`, "What limits").',
         ]
     failures = [r for r in rows if r["error"]]
     if failures:
@@ -265,9 +265,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(text)
     if not a.only:
         a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(
-            "# Accuracy of the frame-aware estimator (issue 5)\n\n" + text, encoding="utf-8"
-        )
+        a.out.write_text("# Accuracy of the frame-aware estimator\n\n" + text, encoding="utf-8")
     return 0
 
 

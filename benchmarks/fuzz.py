@@ -607,7 +607,7 @@ _PRELOAD = [
     "wsr_gtsam.io.log",
     "wsr_gtsam.io.results",
     "wsr_gtsam.core.estimator",
-    "wsr_gtsam.core.window_graph",
+    "wsr_gtsam.core.window",
     "wsr_gtsam.core.shape",
     "wsr_gtsam.core.frames",
     "jsonschema",

@@ -1,4 +1,6 @@
-"""Recorder: lidar + base → one MCAP log (ROS 2 schemas of DESIGN.md, plus /tf_static).
+"""Recorder: lidar + base → one MCAP log (plus /tf_static).
+
+Schemas are the ROS 2 ones of docs/design.md, "Topics and log format".
 
 One loop at ``rate_hz`` asks the controller (tele-op or a script) for a velocity,
 sends it, reads the wheel odometry, collects the scans the lidar thread has

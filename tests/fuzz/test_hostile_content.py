@@ -13,7 +13,7 @@ import benchmarks.fuzz as fz
 from wsr_gtsam.config import preset
 from wsr_gtsam.core.graph import BetweenEdge, PoseGraph
 from wsr_gtsam.core.solvers import solve_lm
-from wsr_gtsam.core.window_graph import gyro_data
+from wsr_gtsam.core.window import gyro_data
 from wsr_gtsam.errors import EstimationError, WarningTally, WsrError
 from wsr_gtsam.io.log import LogReader
 from wsr_gtsam.pipeline import optimize_log, solver_stage

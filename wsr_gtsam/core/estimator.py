@@ -43,9 +43,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-import numpy.typing as npt
 
-from wsr_gtsam.config import Config, as_array
+from wsr_gtsam.config.schema import Config, as_array
 from wsr_gtsam.core.buffers import Rows
 from wsr_gtsam.core.ekf import Ekf
 from wsr_gtsam.core.estimate import Estimate
@@ -55,17 +54,17 @@ from wsr_gtsam.core.graph import (
     PoseGraph,
     eq19_covariance,
     odometry_model_covariance,
+    pose_values,
+    to_gtsam,
 )
 from wsr_gtsam.core.keyframes import Keyframe, KeyframeSelector
 from wsr_gtsam.core.loops import LoopDetector
-from wsr_gtsam.core.model import compose, relative_pose
+from wsr_gtsam.core.model import relative_pose
 from wsr_gtsam.core.plain import solve_plain
 from wsr_gtsam.core.solvers import IncrementalSolver, Solution, solve_lm
 from wsr_gtsam.errors import ConfigError, EstimationError, InputError
 from wsr_gtsam.records import Command, Imu, Mount, Odometry, Record, Scan, TruePose
-
-FloatArray = npt.NDArray[np.float64]
-IntArray = npt.NDArray[np.int64]
+from wsr_gtsam.types import FloatArray, IntArray
 
 log = logging.getLogger(__name__)
 
@@ -106,7 +105,7 @@ class Estimator:
         self.selector = KeyframeSelector(config.keyframes)
         self.detector = LoopDetector(config.loops, config.adjust)
         self.graph = PoseGraph(prior_cov=as_array(config.adjust.K))
-        self.solver = IncrementalSolver()
+        self.solver = IncrementalSolver(qr=config.adjust.isam2_qr)
         self.keyframes: list[Keyframe] = []
         self.imu: list[Imu] = []
         self.truth: list[TruePose] = []
@@ -128,7 +127,6 @@ class Estimator:
         self._counts = {"cmd_vel": 0, "odom": 0, "imu": 0, "scan": 0, "ground_truth": 0}
         self._scans: deque[Scan] = deque()
         self._handler: ScanHandler | None = None
-        self._last_opt = np.zeros(3)
 
     # ------------------------------------------------------------------ input
 
@@ -187,6 +185,26 @@ class Estimator:
     @property
     def pending_scans(self) -> int:
         return len(self._scans)
+
+    def rebuild_solver(self, solver: IncrementalSolver) -> None:
+        """Continue on a fresh ``solver`` after the current one failed (e.g. an iSAM2 update).
+
+        The whole pose graph is re-solved by batch LM and ``solver`` started from
+        that solution.
+        Raises ``EstimationError`` when the fresh solver cannot take the graph either.
+        """
+        sol = solve_lm(self.graph, covariances=False)
+        g, _ = to_gtsam(self.graph)
+        solver.add_factors(g, pose_values(sol.poses))
+        solver.n = self.graph.n
+        try:
+            solver.update()
+        except Exception as again:
+            k = len(self.keyframes) - 1
+            raise EstimationError(
+                f"iSAM2 could not be rebuilt after a failure at keyframe {k}: {again}"
+            ) from None
+        self.solver = solver
 
     def _stamp(self, topic: str, stamp: object) -> int:
         if isinstance(stamp, bool) or not isinstance(stamp, int | np.integer):
@@ -279,7 +297,6 @@ class Estimator:
         if kf.k == 0:
             self.graph.prior_mean = kf.ekf.copy()
             self.solver.add_prior(self.graph)
-            self._last_opt = kf.ekf.copy()
             self.detector.add(0, kf.ekf)
             self.keyframes.append(kf)
             self.solver.update()
@@ -293,20 +310,18 @@ class Estimator:
         edge = BetweenEdge(a.k, kf.k, d, sigma, floored)
         self.graph.between.append(edge)
         self.keyframes.append(kf)
-        # initial guess: the latest optimised pose carried forward by the edge
-        self._last_opt = compose(self._last_opt, d)
-        self.solver.add_between(edge, self._last_opt)
+        # no initial guess: the solver takes the current estimate of a carried forward by
+        # the edge, read only if it needs one (a held-back leaf enters at its exact MAP)
+        self.solver.add_between(edge)
         n_loops = len(self.detector.loops)
         self.detector.add(kf.k, kf.ekf, d, sigma)
         new_loops = self.detector.loops[n_loops:]
         for loop in new_loops:
-            le = LoopEdge(loop.s, loop.e, np.array(loop.offset), self._S)
+            le = LoopEdge(loop.s, loop.e, np.array(loop.offset), self._S, adj.loop_factor)
             self.graph.loops.append(le)
             self.solver.add_loop(le)
             log.info("loop (%d, %d) closed, V = %.4f", loop.s, loop.e, loop.V)
         self.solver.update()
-        if new_loops:
-            self._last_opt = self.solver.pose(kf.k)
 
     def _flush_scans(self) -> None:
         if self._handler is None or not len(self._t):

@@ -3,7 +3,8 @@
 :class:`LogWriter` writes what the simulator and the drivers produce; :class:`LogReader`
 reads those, a bare ``.mcap`` from any ROS 2 tool, or a rosbag2 directory
 (``metadata.yaml`` + ``.mcap`` files, or ``.db3`` via rosbags). Topics are those of
-:class:`~wsr_gtsam.config.TopicsConfig` (remappable); types as in DESIGN.md.
+:class:`~wsr_gtsam.config.TopicsConfig` (remappable); types as in docs/design.md,
+"Topics and log format".
 
 Reading makes one non-seeking pass over each file (the summary section is never
 needed), so a file cut off mid-recording still yields every complete chunk, plus the
@@ -37,7 +38,7 @@ import logging
 import math
 import os
 import struct
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -82,6 +83,32 @@ _ROLE_TYPES: dict[str, tuple[str, ...]] = {
     "ground_truth": (rt.ODOMETRY,),
 }
 _STREAM_ROLES = ("cmd_vel", "odom", "imu", "scan", "ground_truth")
+
+
+def _remap_hint(
+    role: str, topics: Mapping[str, Any], counts: Mapping[str, int], config: TopicsConfig
+) -> str:
+    """``; remap with --topic odom=/wheel/odom``: the present topics of the role's type.
+
+    Topics another role is configured to read come last (``/ground_truth`` is an
+    Odometry too), then the name most like the missing one first.
+    """
+    import difflib
+
+    want = _ROLE_TYPES[role]
+    taken = {getattr(config, r) for r in _ROLE_TYPES if r != role}
+    missing = getattr(config, role)
+    match = sorted(
+        (t for t, s in topics.items() if counts.get(t) and any(w in s.msgtype for w in want)),
+        key=lambda t: (t in taken, -difflib.SequenceMatcher(None, t, missing).ratio(), t),
+    )
+    if not match:
+        return f"; remap with --topic {role}=TOPIC (or [topics] {role} in the configuration)"
+    return f"; remap with --topic {role}={match[0]}" + (
+        f" (also of its type: {', '.join(match[1:])})" if len(match) > 1 else ""
+    )
+
+
 # (type, role) → message converter of the reference decode path (None: Twist, log stamp)
 _FROM_MSG: dict[tuple[str, str], Callable[[Any], Record] | None] = {
     (rt.TWIST, "cmd_vel"): None,
@@ -926,7 +953,10 @@ class LogReader:
                 cut = "; the file is truncated" if any(fc.truncated for fc in contents) else ""
                 if any(fc.losses or fc.damaged_spans for fc in contents):
                     cut += "; the file is damaged (what could be read was used)"
-                raise LogError(f"{name}: no messages on {topic} (topics present: {present}){cut}")
+                hint = _remap_hint(r, topic_summaries, counts, self.topics)
+                raise LogError(
+                    f"{name}: no messages on {topic} (topics present: {present}){cut}{hint}"
+                )
 
         self._check_clocks()
         if any(fc.losses or fc.damaged_spans for fc in contents):
@@ -956,6 +986,11 @@ class LogReader:
             warnings.append(
                 f"no messages on {self.topics.cmd_vel}:"
                 " the estimator falls back to the odometry twist"
+            )
+        if "imu" not in roles_present:
+            warnings.append(
+                f"no messages on {self.topics.imu}: no gyro, so the EKF takes the yaw rate"
+                " from the command and the window graph estimates no gyro bias"
             )
 
         self.mount = self._mount(tf_msgs, warnings)

@@ -3,7 +3,7 @@
 The robot is a TurtleBot3-Burger-style base (two Dynamixel XM430-W210 with
 4096-tick absolute encoders, wheel radius 0.033 m, separation 0.160 m, OpenCR
 board with an MPU9250 IMU) carrying an RPLIDAR A2M8 in the vertical mount of
-DESIGN.md. Each value below says why it is plausible for that hardware.
+docs/design.md ("Laser mount"). Each value below says why it is plausible for that hardware.
 
 * ``ideal`` — no noise and no systematic error at all: the motion, odometry,
   gyro and ranges are exact (up to float rounding). For checking geometry.
@@ -61,6 +61,10 @@ class NoiseParams:
     glass_return_prob: float = 0.0  # a ray crossing the glass returns from it instead
     angle_jitter_rad: float = 0.0  # std of the true ray angle about its nominal bin
     mount_error_rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)  # true vs nominal mount
+    frame_dropout_prob: float = 0.0  # extra loss of returns from the frame (a dark frame)
+    mixed_pixel_prob: float = 0.0  # a beam straddling two surfaces returns between them
+    beam_width_rad: float = 0.0  # angular width of the beam in the scan plane (mixed pixels)
+    spurious_return_prob: float = 0.0  # a return from something in front (dust, spray, a cable)
     # --- operator (tele-op-like driver watching the robot)
     operator_position_noise_m: float = 0.0  # std of the driver's misjudgement of the position
     operator_heading_noise_rad: float = 0.0  # ... and of the heading

@@ -1,4 +1,4 @@
-"""Live window-graph refreshes (``core.window_live``): the sliding window against the full one."""
+"""Live window-graph refreshes (``core.window.live``): the sliding window against the full one."""
 
 from __future__ import annotations
 
@@ -9,13 +9,18 @@ import numpy as np
 import pytest
 
 from wsr_gtsam.config import preset
-from wsr_gtsam.core.window_graph import LoopMeasurement, WindowProblem, problem_from_estimator
-from wsr_gtsam.core.window_live import LiveWindowEstimate, LiveWindowGraph
+from wsr_gtsam.core.window import (
+    LiveWindowEstimate,
+    LiveWindowGraph,
+    LoopMeasurement,
+    WindowProblem,
+    problem_from_estimator,
+)
 from wsr_gtsam.errors import EstimationError
 from wsr_gtsam.io.log import LogReader
 from wsr_gtsam.pipeline import mount_from, run_records
 
-RECORDING = Path(__file__).resolve().parents[2] / "recordings" / "paper_900x1800.mcap"
+RECORDING = Path(__file__).resolve().parents[3] / "recordings" / "paper_900x1800.mcap"
 W = 60  # small, so the 3-lap recording (≈ 400 keyframes) slides several times
 
 
