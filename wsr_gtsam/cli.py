@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Annotated, Any, TypeVar
 import typer
 
 from wsr_gtsam import __version__
-from wsr_gtsam.errors import ResultError, WsrError
+from wsr_gtsam.errors import ResultError, WarningTally, WsrError
 
 if TYPE_CHECKING:
     from rich.console import Console
@@ -63,16 +63,21 @@ def _errors(fn: F) -> F:
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
+        # repeated warnings: one line per kind with its count (at the end for batch runs)
+        tally = WarningTally.install(defer=fn.__name__ not in ("live", "record", "teleop"))
         try:
             return fn(*args, **kwargs)
         except WsrError as exc:
             if _state["debug"]:
                 raise
+            tally.flush()
             _err().print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
             raise typer.Exit(1) from None
         except KeyboardInterrupt:
             _err().print("interrupted")
             raise typer.Exit(130) from None
+        finally:
+            tally.flush()
 
     return wrapper  # type: ignore[return-value]
 
@@ -724,6 +729,26 @@ def batch(
         raise typer.Exit(130)
     if result.failed:
         raise typer.Exit(1)
+
+
+@app.command(short_help="Rewrite a damaged or cut-off log as a complete MCAP.")
+@_errors
+def repair(
+    log: Annotated[Path, typer.Argument(metavar="LOG", help="a damaged or footer-less .mcap")],
+    out_path: Annotated[
+        Path | None, typer.Option("--out", help="FIXED.mcap (default LOG.repaired.mcap)")
+    ] = None,
+) -> None:
+    """Write a complete MCAP (summary, footer) of what a damaged or cut-off log still holds."""
+    from wsr_gtsam.io.log import repair_log
+
+    r = repair_log(log, out_path)
+    state = "; ".join(r.problems) if r.problems else "the log was whole"
+    _out().print(
+        f"wrote {r.path}: {r.messages} messages on {r.channels} channels ({state})",
+        highlight=False,
+        soft_wrap=True,
+    )
 
 
 # --------------------------------------------------------------------------- the robot

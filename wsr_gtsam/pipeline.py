@@ -8,10 +8,11 @@ only formats the :class:`RunResult` this returns; nothing here prints.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import time
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -27,7 +28,7 @@ from wsr_gtsam.core.metrics import StageError, WindowShapeLike, truth_error
 from wsr_gtsam.core.scan import ExtractionStats
 from wsr_gtsam.core.shape import WindowShape, fit_window, fit_window_mc
 from wsr_gtsam.core.window import LoopMeasurement, WindowGraphResult, solve_for_estimator
-from wsr_gtsam.errors import ConfigError, EstimationError
+from wsr_gtsam.errors import ConfigError, EstimationError, WsrError
 from wsr_gtsam.io.log import LogReader, LogSummary
 from wsr_gtsam.io.results import PlacedDots, ResultPaths, write_result_folder
 from wsr_gtsam.records import Mount, Record, TruePose, WindowTruth
@@ -136,6 +137,18 @@ def remap_topics(topics: TopicsConfig, remaps: Iterable[str]) -> TopicsConfig:
     return dataclasses.replace(topics, **changes)
 
 
+@contextlib.contextmanager
+def solver_stage(stage: str) -> Iterator[None]:
+    """Turn a GTSAM failure (``RuntimeError``, e.g. an indeterminate linear system from
+    degenerate input) into an ``EstimationError`` naming the stage, never a traceback."""
+    try:
+        yield
+    except RuntimeError as e:
+        text = " ".join(str(e).split())
+        text = text if len(text) <= 200 else text[:197] + "..."
+        raise EstimationError(f"{stage}: the solver failed: {text}") from None
+
+
 def run_records(
     records: Iterable[Record],
     config: Config,
@@ -150,14 +163,15 @@ def run_records(
     est.set_scan_handler(tracker)
     t0 = time.perf_counter()
     last_report = t0
-    for i, rec in enumerate(records):
-        est.add(rec)
-        if progress is not None and span_ns is not None and i % 512 == 0:
-            now = time.perf_counter()
-            if now - last_report > 0.1:
-                last_report = now
-                lo, hi = span_ns
-                progress(min(1.0, max(0.0, (rec.stamp_ns - lo) / max(hi - lo, 1))))
+    with solver_stage("incremental estimation"):
+        for i, rec in enumerate(records):
+            est.add(rec)
+            if progress is not None and span_ns is not None and i % 512 == 0:
+                now = time.perf_counter()
+                if now - last_report > 0.1:
+                    last_report = now
+                    lo, hi = span_ns
+                    progress(min(1.0, max(0.0, (rec.stamp_ns - lo) / max(hi - lo, 1))))
     if progress is not None:
         progress(1.0)
     return est, tracker, time.perf_counter() - t0
@@ -176,13 +190,15 @@ def solve_stages(
     timings: dict[str, float] = {}
     t = time.perf_counter()
     step("pose adjustment")
-    estimate = est.finish(solver)
+    with solver_stage(f"pose adjustment ({solver or config.adjust.solver})"):
+        estimate = est.finish(solver)
     timings["solve"] = time.perf_counter() - t
     window_graph = None
     if config.window.enabled:
         t = time.perf_counter()
         step("window graph")
-        window_graph = solve_for_estimator(est, tracker, estimate, config)
+        with solver_stage("window graph"):
+            window_graph = solve_for_estimator(est, tracker, estimate, config)
         estimate = dataclasses.replace(
             estimate,
             optimized=window_graph.poses,
@@ -296,15 +312,63 @@ def optimize_log(
     ``solver`` overrides ``config.adjust.solver`` for the pose adjustment
     (``isam2``, ``lm`` or ``plain``); with ``config.window.enabled`` that
     adjustment only starts the window graph, which is solved by LM. ``stage``
-    is told the name of each step as it starts. Raises ``WsrError`` subclasses only.
+    is told the name of each step as it starts. Raises ``WsrError``
+    subclasses only, each naming the log (content errors are prefixed with its path).
     """
+    try:
+        return _optimize_log(
+            path, config, solver=solver, out_dir=out_dir, rrd=rrd, report=report,
+            progress=progress, stage=stage,
+        )  # fmt: skip
+    except WsrError as e:
+        raise with_source(e, path) from None
+
+
+def with_source(e: WsrError, path: str | Path) -> WsrError:
+    """``e`` with its message prefixed by the log's path, unless it names the log already."""
+    text = str(e)
+    p = str(path)
+    if p in text or (Path(p).name and text.startswith(Path(p).name)):
+        return e
+    return type(e)(f"{p}: {text}")
+
+
+def impossible_motion_warnings(est: Estimator, config: Config) -> list[str]:
+    """One line per topic whose physically impossible messages the estimator dropped."""
+    lim = config.input
+    topics = {
+        "odom": config.topics.odom, "cmd_vel": config.topics.cmd_vel, "imu": config.topics.imu,
+    }  # fmt: skip
+    out = []
+    for key, n in est.stats().items():
+        if key.startswith("rejected_") and isinstance(n, int) and n:
+            topic = topics.get(key.removeprefix("rejected_"), key)
+            out.append(
+                f"{topic}: {n} messages dropped: physically impossible motion (beyond"
+                f" input.max_speed_mps = {lim.max_speed_mps:g} m/s or input.max_yaw_rate_radps"
+                f" = {lim.max_yaw_rate_radps:g} rad/s)"
+            )
+    return out
+
+
+def _optimize_log(
+    path: str | Path,
+    config: Config,
+    *,
+    solver: str | None,
+    out_dir: str | Path | None,
+    rrd: str | Path | None,
+    report: bool,
+    progress: Progress | None,
+    stage: Stage | None,
+) -> RunResult:
     step = stage or (lambda name: None)
     timings: dict[str, float] = {}
     t = time.perf_counter()
     # the frame-aware estimator cannot run without scans: say so with the file and topic
     require = ("odom", "scan") if config.window.enabled else ("odom",)
     step("reading")
-    with LogReader(path, config.topics, require=require) as reader:
+    with LogReader(path, config.topics, require=require, limits=config.input) as reader:
         summary = reader.summary()
         timings["index"] = time.perf_counter() - t
         mount, mount_source = mount_from(config, reader.mount)
@@ -332,7 +396,7 @@ def optimize_log(
         timings=timings,
     )
     result.log_summary = summary
-    result.warnings = list(summary.warnings)
+    result.warnings = list(summary.warnings) + impossible_motion_warnings(est, config)
     if out_dir is not None:
         t = time.perf_counter()
         step("writing")

@@ -182,6 +182,7 @@ def gyro_of(problem: WindowProblem, config: Config) -> GyroData | None:
         segment_s=wc.bias_segment_s,
         command_stamps_ns=problem.command_stamps_ns,
         command_vw=problem.command_vw,
+        max_gap_s=config.ekf.max_gap_s,
     )
 
 
@@ -349,6 +350,9 @@ def residual_rms(
 # --------------------------------------------------------------------------- factors
 
 
+BLIND_GYRO_SIGMA_RAD = 1e3  # the gyro term of an edge the gyro did not see: no information
+
+
 def odometry_terms(
     config: Config, edges: Sequence[OdometryEdge], gyro: GyroData | None, n: int, k0: int = 0
 ) -> list[OdometryTerm]:
@@ -371,6 +375,8 @@ def odometry_terms(
         gy = None
         if gyro is not None:
             sig.append(np.sqrt(wc.gyro_noise_rad_per_sqrt_s**2 * gyro.dt[a] + wc.gyro_floor_rad**2))
+            if gyro.blind is not None and gyro.blind[a]:
+                sig[-1] = BLIND_GYRO_SIGMA_RAD
             gy = (float(gyro.turn[a]), float(gyro.dt[a]), int(gyro.segment[a]))
         out.append((e, np.array(sig), gy))
     return out
@@ -419,9 +425,14 @@ def fixed_factors(
         )
         walk = config.ekf.gyro_bias_walk * np.sqrt(wc.bias_segment_s)
         for i in range(n_seg - 1):
+            # a bias variable several segments on (across a gap) walks for that long
+            k = 1 if gyro.steps is None or i >= len(gyro.steps) else int(gyro.steps[i])
             g.add(
                 gtsam.BetweenFactorVector(
-                    B(i), B(i + 1), np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, walk)
+                    B(i),
+                    B(i + 1),
+                    np.zeros(1),
+                    gtsam.noiseModel.Isotropic.Sigma(1, walk * np.sqrt(k)),
                 )
             )
         g.add(

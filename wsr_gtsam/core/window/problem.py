@@ -10,6 +10,7 @@ the stationary periods that fix its bias.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -265,6 +266,12 @@ class GyroData:
     segment: IntArray  # (N−1,) bias variable of each edge
     n_segments: int
     stationary_bias: list[tuple[int, float, float]]  # (segment, mean rad/s, σ rad/s)
+    # (n_segments−1,) bias_segment_s steps from each bias variable to the next: 1 but
+    # across a time gap, whose empty segments get no variable (memory does not grow
+    # with a gap); None: all 1
+    steps: IntArray | None = None
+    # (N−1,) edges the gyro did not see (a gap in its samples): no gyro term; None: none
+    blind: npt.NDArray[np.bool_] | None = None
 
     @property
     def initial_bias(self) -> float:
@@ -285,8 +292,13 @@ def gyro_data(
     still_speed: float = 1e-3,
     still_rate: float = 2e-3,
     min_still_samples: int = 20,
+    max_gap_s: float = math.inf,
 ) -> GyroData:
     """Integrate the yaw rate between keyframes; bias from stationary periods.
+
+    An edge that overlaps a gap of more than ``max_gap_s`` between gyro samples (data
+    lost) is *blind*: its turn is taken from the wheel odometry, for the initial
+    guess only, and its gyro term carries no information (``blind``).
 
     A sample is stationary when the wheel odometry is still (speed and turn rate
     below ``still_speed``/``still_rate``) and the last command (if given) is zero:
@@ -307,8 +319,21 @@ def gyro_data(
     ang = np.interp(tk, ti, cum)
     turn = np.diff(ang)
     dt = np.diff(tk)
-    seg = np.floor((tk[:-1] - tk[0]) / max(segment_s, 1e-9)).astype(np.int64)
-    n_seg = int(seg.max()) + 1 if len(seg) else 1
+    blind = None
+    holes = np.flatnonzero(np.diff(it) > max_gap_s * 1e9)
+    if len(holes):
+        blind = np.zeros(len(turn), dtype=bool)
+        for h in holes:
+            blind |= (ks[:-1] < it[h + 1]) & (ks[1:] > it[h])
+        o_t = np.asarray(odom_stamps_ns, dtype=np.int64)
+        o_th = np.unwrap(np.asarray(odom_poses, dtype=float)[:, 2])
+        turn = np.where(blind, np.diff(np.interp(ks, o_t, o_th)), turn)
+    raw_seg = np.floor((tk[:-1] - tk[0]) / max(segment_s, 1e-9)).astype(np.int64)
+    # one bias variable per segment that holds a keyframe edge (dense indices)
+    occupied, seg = np.unique(raw_seg, return_inverse=True)
+    seg = seg.astype(np.int64)
+    n_seg = len(occupied) if len(raw_seg) else 1
+    steps = np.diff(occupied).astype(np.int64) if len(occupied) > 1 else None
     # stationary samples
     ot = np.asarray(odom_stamps_ns, dtype=np.int64)
     op = np.asarray(odom_poses, dtype=float)
@@ -332,11 +357,12 @@ def gyro_data(
         if s1 - s0 < min_still_samples:
             continue
         tm = 0.5 * (ti[s0] + ti[s1 - 1])
-        sg = int(np.clip(np.floor((tm - tk[0]) / max(segment_s, 1e-9)), 0, n_seg - 1))
+        raw = np.floor((tm - tk[0]) / max(segment_s, 1e-9))
+        sg = int(np.clip(np.searchsorted(occupied, raw, side="right") - 1, 0, n_seg - 1))
         vals = w[s0:s1]
         sigma = max(float(np.std(vals)) / np.sqrt(len(vals)), 1e-5)
         priors.append((sg, float(np.mean(vals)), sigma))
-    return GyroData(turn, dt, seg, n_seg, priors)
+    return GyroData(turn, dt, seg, n_seg, priors, steps, blind)
 
 
 @dataclass(frozen=True)
