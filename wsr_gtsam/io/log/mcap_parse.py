@@ -9,7 +9,6 @@ start of the cut chunk (as ``mcap recover`` does). Internal to :mod:`wsr_gtsam.i
 from __future__ import annotations
 
 import io
-import logging
 import struct
 from dataclasses import dataclass, field
 from typing import Any
@@ -20,8 +19,6 @@ from mcap.records import Channel, Chunk, Message, MessageIndex, Schema
 from mcap.stream_reader import breakup_chunk, get_chunk_data_stream
 
 from wsr_gtsam.errors import LogError
-
-log = logging.getLogger(__package__)  # the package's one logger, "wsr_gtsam.io.log"
 
 _MAGIC = b"\x89MCAP0\r\n"
 

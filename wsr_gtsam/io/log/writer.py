@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import logging
 import os
 from pathlib import Path
 
@@ -15,8 +14,6 @@ from wsr_gtsam.errors import LogError
 from wsr_gtsam.io import ros_types as rt
 from wsr_gtsam.io.log.truth import GROUND_TRUTH_METADATA, truth_metadata
 from wsr_gtsam.records import Command, Imu, Mount, Odometry, Record, Scan, TruePose, WindowTruth
-
-log = logging.getLogger(__package__)  # the package's one logger, "wsr_gtsam.io.log"
 
 _LIBRARY = "wsr-gtsam"
 
