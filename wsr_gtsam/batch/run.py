@@ -87,14 +87,7 @@ def run_batch(
             )
             for lg, name in pairs
         ]
-        if isinstance(executor, cf.Executor):
-            runner: _Runner = _PoolRunner(jobs, executor)
-        elif executor == "ray":
-            runner = _RayRunner(jobs if ray_address is None else None, ray_address)
-        elif executor == "process":
-            runner = _PoolRunner(jobs)
-        else:
-            raise WsrError(f"executor {executor!r}: choose 'process' or 'ray'")
+        runner = _make_runner(executor, jobs, ray_address)
         counts = BatchProgress(total=len(tasks))
         records: list[LogRecord] = []
         interrupted = False
@@ -129,6 +122,19 @@ def run_batch(
         )
         write_summary(result)
     return result
+
+
+def _make_runner(
+    executor: ExecutorKind | cf.Executor, jobs: int, ray_address: str | None
+) -> _Runner:
+    """The runner of ``run_batch``'s ``executor`` argument (see there)."""
+    if isinstance(executor, cf.Executor):
+        return _PoolRunner(jobs, executor)
+    if executor == "ray":
+        return _RayRunner(jobs if ray_address is None else None, ray_address)
+    if executor == "process":
+        return _PoolRunner(jobs)
+    raise WsrError(f"executor {executor!r}: choose 'process' or 'ray'")
 
 
 def _drive(

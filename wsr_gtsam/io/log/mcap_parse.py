@@ -4,6 +4,9 @@ Chunks are read and CRC-checked with the ``mcap`` package; a damaged one is skip
 and its messages counted as lost, broken framing is crossed by a linear scan for the
 next intact chunk, and a file cut off mid-chunk yields the complete messages at the
 start of the cut chunk (as ``mcap recover`` does). Internal to :mod:`wsr_gtsam.io.log`.
+
+:meth:`_McapParser.parse` is one loop of about 90 lines on purpose: it is a single state
+machine over the record framing, and its break/continue decisions read best together.
 """
 
 from __future__ import annotations

@@ -4,6 +4,9 @@ Reading makes one non-seeking pass over each file (:mod:`.mcap_parse`); content 
 checked against ``input`` limits (:class:`~wsr_gtsam.config.InputConfig`) at the scan,
 and messages are decoded with the ``rosbags`` CDR deserialiser only when
 :meth:`LogReader.records` yields them.
+
+About 650 lines, one class: the checks share the reader's limits, topics and streams,
+and splitting them out would pass that state around instead.
 """
 
 from __future__ import annotations
@@ -160,72 +163,15 @@ class LogReader:
     # The scan: route channels to roles, check types, sort by stamp.
     def _index(self, contents: list[_FileContents], require: tuple[str, ...]) -> None:
         name = str(self.path)
-        role_of = {getattr(self.topics, r): r for r in _ROLE_TYPES}
         by_topic: dict[str, list[_Conn]] = {}
         for fc in contents:
             for c in fc.conns:
                 by_topic.setdefault(c.topic, []).append(c)
         warnings: list[str] = []
-        topic_summaries: dict[str, TopicSummary] = {}
         stamps: list[np.ndarray] = []
         self._streams: list[tuple[str, str, str, list[memoryview | bytes], list[int]]] = []
         tf_msgs: list[Any] = []
-        for topic, conns in by_topic.items():
-            types = {c.msgtype for c in conns}
-            role = role_of.get(topic)
-            msgs = [m for c in conns for m in c.messages]
-            if role is not None and msgs:
-                msgtype = conns[0].msgtype
-                if len(types) > 1:
-                    raise LogError(f"{name}: {topic} carries several types {sorted(types)}")
-                if msgtype not in _ROLE_TYPES[role]:
-                    want = " or ".join(_ROLE_TYPES[role])
-                    raise LogError(f"{name}: {topic} has type {msgtype!r}; expected {want}")
-                if conns[0].encoding != "cdr":
-                    raise LogError(
-                        f"{name}: {topic} uses message encoding {conns[0].encoding!r}; expected cdr"
-                    )
-                if not rt.ensure_type(msgtype, conns[0].schema):
-                    raise LogError(f"{name}: unknown message type {msgtype!r} on {topic}")
-                if role == "tf_static":
-                    tf_msgs.extend(self._decode(topic, msgtype, raw, t) for t, raw in msgs)
-                    st = [t for t, _ in msgs]
-                else:
-                    try:
-                        st = (
-                            [rt.header_stamp_ns(raw) for _, raw in msgs]
-                            if msgtype in rt.HEADER_TYPES
-                            else [t for t, _ in msgs]
-                        )
-                    except (struct.error, IndexError):
-                        raise LogError(f"{name}: corrupt {msgtype} message on {topic}") from None
-                    arr = np.asarray(st, dtype=np.int64)
-                    self._check_stamps(topic, arr)
-                    keep = self._check_skew(topic, msgs, arr, warnings)
-                    if keep is not None:
-                        msgs = [m for m, k in zip(msgs, keep, strict=True) if k]
-                        arr = arr[keep]
-                        st = arr.tolist()
-                    keep = self._check_content(role, topic, msgtype, msgs, arr, warnings)
-                    if keep is not None:
-                        msgs = [m for m, k in zip(msgs, keep, strict=True) if k]
-                        arr = arr[keep]
-                        st = arr.tolist()
-                    back = int(np.count_nonzero(np.diff(arr) < 0)) if len(arr) > 1 else 0
-                    if back:
-                        warnings.append(f"{topic}: stamps go backwards {back} times (re-sorted)")
-                    self._streams.append((role, topic, msgtype, [raw for _, raw in msgs], st))
-            else:
-                st = [t for c in conns for t, _ in c.messages]
-                back = 0
-            topic_summaries[topic] = TopicSummary(
-                topic=topic,
-                msgtype=", ".join(sorted(types)),
-                count=len(msgs),
-                start_ns=min(st) if st else None,
-                end_ns=max(st) if st else None,
-                backwards=back if role not in (None, "tf_static") else 0,
-            )
+        topic_summaries = self._index_topics(name, by_topic, warnings, tf_msgs)
 
         counts = {t: s.count for t, s in topic_summaries.items()}
         present = ", ".join(sorted(t for t, c in counts.items() if c)) or "none"
@@ -282,6 +228,87 @@ class LogReader:
                 if mname == GROUND_TRUTH_METADATA:
                     self.window_truth = _truth_from_metadata(name, meta)
 
+        self._summary = self._summarise(
+            name, contents, topic_summaries, roles_present, cmd_type, warnings, start, end
+        )
+
+    def _index_topics(
+        self, name: str, by_topic: dict[str, list[_Conn]], warnings: list[str], tf_msgs: list[Any]
+    ) -> dict[str, TopicSummary]:
+        """Check, stamp and summarise every topic; the role topics become ``self._streams``."""
+        role_of = {getattr(self.topics, r): r for r in _ROLE_TYPES}
+        topic_summaries: dict[str, TopicSummary] = {}
+        for topic, conns in by_topic.items():
+            types = {c.msgtype for c in conns}
+            role = role_of.get(topic)
+            msgs = [m for c in conns for m in c.messages]
+            if role is not None and msgs:
+                msgtype = conns[0].msgtype
+                if len(types) > 1:
+                    raise LogError(f"{name}: {topic} carries several types {sorted(types)}")
+                if msgtype not in _ROLE_TYPES[role]:
+                    want = " or ".join(_ROLE_TYPES[role])
+                    raise LogError(f"{name}: {topic} has type {msgtype!r}; expected {want}")
+                if conns[0].encoding != "cdr":
+                    raise LogError(
+                        f"{name}: {topic} uses message encoding {conns[0].encoding!r}; expected cdr"
+                    )
+                if not rt.ensure_type(msgtype, conns[0].schema):
+                    raise LogError(f"{name}: unknown message type {msgtype!r} on {topic}")
+                if role == "tf_static":
+                    tf_msgs.extend(self._decode(topic, msgtype, raw, t) for t, raw in msgs)
+                    st = [t for t, _ in msgs]
+                else:
+                    try:
+                        st = (
+                            [rt.header_stamp_ns(raw) for _, raw in msgs]
+                            if msgtype in rt.HEADER_TYPES
+                            else [t for t, _ in msgs]
+                        )
+                    except (struct.error, IndexError):
+                        raise LogError(f"{name}: corrupt {msgtype} message on {topic}") from None
+                    arr = np.asarray(st, dtype=np.int64)
+                    self._check_stamps(topic, arr)
+                    keep = self._check_skew(topic, msgs, arr, warnings)
+                    if keep is not None:
+                        msgs = [m for m, k in zip(msgs, keep, strict=True) if k]
+                        arr = arr[keep]
+                        st = arr.tolist()
+                    keep = self._check_content(role, topic, msgtype, msgs, arr, warnings)
+                    if keep is not None:
+                        msgs = [m for m, k in zip(msgs, keep, strict=True) if k]
+                        arr = arr[keep]
+                        st = arr.tolist()
+                    back = int(np.count_nonzero(np.diff(arr) < 0)) if len(arr) > 1 else 0
+                    if back:
+                        warnings.append(f"{topic}: stamps go backwards {back} times (re-sorted)")
+                    self._streams.append((role, topic, msgtype, [raw for _, raw in msgs], st))
+            else:
+                st = [t for c in conns for t, _ in c.messages]
+                back = 0
+            topic_summaries[topic] = TopicSummary(
+                topic=topic,
+                msgtype=", ".join(sorted(types)),
+                count=len(msgs),
+                start_ns=min(st) if st else None,
+                end_ns=max(st) if st else None,
+                backwards=back if role not in (None, "tf_static") else 0,
+            )
+        return topic_summaries
+
+    def _summarise(
+        self,
+        name: str,
+        contents: list[_FileContents],
+        topic_summaries: dict[str, TopicSummary],
+        roles_present: dict[str, str],
+        cmd_type: str | None,
+        warnings: list[str],
+        start: int | None,
+        end: int | None,
+    ) -> LogSummary:
+        """The summary of an indexed log; logs the truncation and damage, and refuses a log
+        that lost more than ``input.max_damage_lost_fraction`` of its messages."""
         truncated = any(fc.truncated for fc in contents)
         lost = sum(fc.lost_bytes for fc in contents)
         lost_est = sum(fc.lost_messages_estimate for fc in contents)
@@ -312,7 +339,7 @@ class LogReader:
                 warnings.insert(0, text)
                 log.warning("%s", text)
 
-        self._summary = LogSummary(
+        return LogSummary(
             path=name,
             files=self._files,
             topics=topic_summaries,
