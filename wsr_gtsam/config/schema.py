@@ -248,8 +248,9 @@ class WindowGraphConfig:
     # Adds the far dots' profile-bias bounds (scan.top_edge_m, scan.bead_height_m: a
     # point on a bevelled top edge or a bead) to their σ as one shared term per edge and
     # sign, shrunk where the edge's dense-face dots pin it (assemble.graph_dot_sigma).
-    # Off (the default): each dot carries its own σ alone.
-    profile_bias: bool = False
+    # On by default: the extraction keeps such points (a far face seen only through its
+    # top edge) on the understanding that their bias is modelled. Off: each dot's own σ.
+    profile_bias: bool = True
 
 
 @dataclass(frozen=True)

@@ -110,11 +110,11 @@ def test_the_profile_bias_enters_a_dots_sigma_only_when_switched_on() -> None:
         sigma=np.full(n, 0.003),
         bias=np.full(n, 0.008),
     )
-    cfg = default_config()
-    assert not cfg.window.profile_bias
+    on = default_config()
+    assert on.window.profile_bias
     edge = np.zeros(n, np.int64)
-    np.testing.assert_allclose(wa.dot_sigmas(dots, cfg, edge), 0.003)
-    on = dataclasses.replace(cfg, window=dataclasses.replace(cfg.window, profile_bias=True))
+    off = dataclasses.replace(on, window=dataclasses.replace(on.window, profile_bias=False))
+    np.testing.assert_allclose(wa.dot_sigmas(dots, off, edge), 0.003)
     np.testing.assert_allclose(wa.dot_sigmas(dots, on, edge), np.sqrt(0.003**2 + n * 0.008**2))
     np.testing.assert_allclose(
         wa.dot_sigmas(dots.select(np.arange(n) < 5), on), np.hypot(0.003, 0.008)
