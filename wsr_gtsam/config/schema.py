@@ -250,6 +250,10 @@ class WindowGraphConfig:
     # sign, shrunk where the edge's dense-face dots pin it (assemble.graph_dot_sigma).
     # Off (the default): each dot carries its own σ alone.
     profile_bias: bool = False
+    # Adds to each edge's reported σ the excess disagreement between its near-face and
+    # far-face dots, an error common to one group that the independent dot noise cannot
+    # show (core/window/systematic.py). Reported σ only: the estimate is unchanged.
+    edge_disagreement: bool = True
 
 
 @dataclass(frozen=True)

@@ -77,6 +77,7 @@ from wsr_gtsam.core.window.problem import (
     odometry_edges,
     problem_of_run,
 )
+from wsr_gtsam.core.window.systematic import edge_disagreement_sigma, propagate_edge_offsets
 from wsr_gtsam.errors import EstimationError
 from wsr_gtsam.types import BoolArray, FloatArray, IntArray
 
@@ -316,6 +317,18 @@ def _result(
     # on every side and corner coordinate keeps the reported σ honest.
     sys2 = wc.systematic_sigma_m**2
     corners_cov = model.corner_covariances(values, marginals) + sys2 * np.eye(2)[None]
+    edge_u, extra_side_var = np.zeros(model.n_edges), np.zeros(model.n_edges)
+    if wc.edge_disagreement:
+        # near and far faces of one edge disagreeing: an error common to one
+        # group's dots, which the graph's independent dot noise cannot show
+        inl = ok & (weights > 0.5)
+        sigma = dot_sigmas(dots, run.config, edge_of, r_final)
+        edge_u = edge_disagreement_sigma(
+            dots.range_m, r_final, edge_of, inl, sigma, weights, wc.far_side_m, model.n_edges
+        )
+        alpha, d = model.lines(values)
+        extra_cov, extra_side_var = propagate_edge_offsets(model.corners(values), alpha, d, edge_u)
+        corners_cov = corners_cov + extra_cov
     if gyro is not None:
         bias = np.array([values.atVector(B(i))[0] for i in range(gyro.n_segments)])
         bias_std = np.array(
@@ -331,7 +344,9 @@ def _result(
     if wc.calibrate_mount_rotation:
         mount_rot = np.asarray(values.atVector(KEY_R), dtype=float)
         mount_rot_std = np.sqrt(np.diag(marginals.marginalCovariance(KEY_R)))
-    shape = _shape(model, values, marginals, corners_cov, r_final, edge_of, weights, sys2)
+    shape = _shape(
+        model, values, marginals, corners_cov, r_final, edge_of, weights, sys2, extra_side_var
+    )
     return WindowGraphResult(
         poses=poses,
         covariances=covs,
@@ -485,8 +500,13 @@ def _shape(
     edge_of: IntArray,
     weights: FloatArray,
     systematic_var: float = 0.0,
+    side_extra_var: FloatArray | None = None,
 ) -> WindowShape:
-    """The solved window as a ``WindowShape`` (σ from the joint marginals + a systematic floor)."""
+    """The solved window as a ``WindowShape`` (σ from the joint marginals + a systematic floor).
+
+    ``side_extra_var`` (m², side j from corner j to j+1) adds the edges'
+    near/far disagreement (``systematic.edge_disagreement_sigma``).
+    """
     corners = model.corners(values)
     inl = (edge_of >= 0) & (weights > 0.5)
     rms, edge_rms = residual_rms(residual, edge_of, inl, model.n_edges)
@@ -496,7 +516,9 @@ def _shape(
         s = np.asarray(values.atVector(KEY_S), dtype=float)
         s_std = np.sqrt(np.diag(marginals.marginalCovariance(KEY_S)))
         order = np.argsort(s, kind="stable")
-        sides, sides_std = s[order], np.sqrt(s_std[order] ** 2 + systematic_var)
+        extra = np.zeros(2) if side_extra_var is None else np.asarray(side_extra_var)[:2]
+        sides = s[order]
+        sides_std = np.sqrt(s_std[order] ** 2 + systematic_var + extra[order])
         # heading of the longer side, in (−π/2, π/2]
         heading = w.theta() + (0.0 if order[1] == 0 else np.pi / 2)
         heading = float(wrap_angle(2 * heading) / 2)
@@ -504,7 +526,10 @@ def _shape(
         center = np.array([w.x(), w.y()])
     else:
         sides = np.linalg.norm(np.roll(corners, -1, axis=0) - corners, axis=1)
-        sides_std = np.sqrt(_polygon_side_std(model, values, marginals) ** 2 + systematic_var)
+        extra = np.zeros(len(sides)) if side_extra_var is None else np.asarray(side_extra_var)
+        sides_std = np.sqrt(
+            _polygon_side_std(model, values, marginals) ** 2 + systematic_var + extra
+        )
         center = corners.mean(axis=0)
         j, heading = longest_edge_heading(corners)
         # the longest edge's direction is its normal's α_j turned by π/2: the same σ
