@@ -251,6 +251,10 @@ class WindowGraphConfig:
     # On by default: the extraction keeps such points (a far face seen only through its
     # top edge) on the understanding that their bias is modelled. Off: each dot's own σ.
     profile_bias: bool = True
+    # Adds to each edge's reported σ the excess disagreement between its near-face and
+    # far-face dots, an error common to one group that the independent dot noise cannot
+    # show (core/window/systematic.py). Reported σ only: the estimate is unchanged.
+    edge_disagreement: bool = True
 
 
 @dataclass(frozen=True)
