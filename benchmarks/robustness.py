@@ -43,6 +43,7 @@ import numpy as np
 from benchmarks.provenance import code_version
 
 if TYPE_CHECKING:
+    from wsr_gtsam.config import Config
     from wsr_gtsam.sim.worlds import WorldParams
 
 SIDE_BOUND_M = 0.003
@@ -57,10 +58,10 @@ def run_world(seed: int) -> dict[str, Any]:
     return evaluate_world(draw_world(seed))
 
 
-def evaluate_world(world: WorldParams) -> dict[str, Any]:
-    """One world through the ``default`` estimator: errors, σ and z of sides, corners, heading.
+def evaluate_world(world: WorldParams, config: Config | None = None) -> dict[str, Any]:
+    """One world through the estimator: errors, σ and z of sides, corners, heading.
 
-    The simulation's seed is the world's own.
+    ``config`` defaults to the ``default`` preset. The simulation's seed is the world's own.
     """
     from wsr_gtsam.config import default_config
     from wsr_gtsam.core.metrics import corner_errors, match_corners, signed_area
@@ -76,7 +77,8 @@ def evaluate_world(world: WorldParams) -> dict[str, Any]:
     out["duration_s"] = sim.duration_s
     out["sim_s"] = time.perf_counter() - t0
     truth = np.array(sim.truth.corners, dtype=float)
-    config = default_config()
+    if config is None:
+        config = default_config()
     t1 = time.perf_counter()
     try:
         est, tracker, _ = run_records(sim.records, config, sim.mount)

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from benchmarks.robustness import evaluate_world
+from wsr_gtsam.config import default_config
 from wsr_gtsam.core.window.model import RECT_NORMAL_ANGLE
 from wsr_gtsam.core.window.systematic import edge_disagreement_sigma, propagate_edge_offsets
 from wsr_gtsam.sim.worlds import draw_world
@@ -53,9 +56,12 @@ def test_rectangle_offsets_reach_the_sides_they_set() -> None:
 
 
 def test_a_world_whose_far_faces_disagree_reports_a_sigma_that_covers_its_error() -> None:
-    """World 32 of the family: its shorter side ≈ 4.7 mm off, which the graph's marginals alone
-    put at 4.5σ; its near and far faces disagree, and that disagreement covers it."""
-    r = evaluate_world(draw_world(32))
+    """World 32 of the family without the profile-bias term: its shorter side ≈ 4.7 mm off,
+    which the graph's marginals alone put at 4.5σ; its near and far faces disagree, and that
+    disagreement covers it."""
+    cfg = default_config()
+    cfg = dataclasses.replace(cfg, window=dataclasses.replace(cfg.window, profile_bias=False))
+    r = evaluate_world(draw_world(32), cfg)
     assert not r["error"]
     err, std = np.abs(np.asarray(r["side_err"])), np.asarray(r["side_std"])
     assert err[0] > 0.003  # the world is a hard one: its side is beyond the 3 mm bound
