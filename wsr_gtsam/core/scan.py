@@ -37,9 +37,7 @@ import numpy.typing as npt
 from wsr_gtsam.config.schema import ScanConfig
 from wsr_gtsam.errors import EstimationError, InputError
 from wsr_gtsam.records import Mount, Scan
-
-FloatArray = npt.NDArray[np.float64]
-IntArray = npt.NDArray[np.int64]
+from wsr_gtsam.types import FloatArray, IntArray
 
 INVALID_REASONS: tuple[str, ...] = ("nan", "inf", "nonpositive", "below_min", "above_max")
 """Why a ray is dropped, in the order the tests are applied (a ray counts once)."""

@@ -13,7 +13,6 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
-import numpy.typing as npt
 
 from wsr_gtsam.core.graph import (
     BetweenEdge,
@@ -28,8 +27,7 @@ from wsr_gtsam.core.graph import (
     values_to_poses,
 )
 from wsr_gtsam.errors import EstimationError
-
-FloatArray = npt.NDArray[np.float64]
+from wsr_gtsam.types import FloatArray
 
 log = logging.getLogger(__name__)
 
