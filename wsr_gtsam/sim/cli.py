@@ -50,25 +50,9 @@ def simulate_config(
     )
 
 
-def simulate_command(
-    out: Path,
-    *,
-    world: str = "default",
-    seed: int = 0,
-    window: str | None = None,
-    polygon: str | None = None,
-    laps: int = 3,
-    direction: str = "ccw",
-    noise: str = "paper",
-    scene: str = "lab",
-    resolution_deg: float | None = None,
-) -> Path:
-    """Simulate what :func:`simulate_config` makes of these options and write ``out``."""
-    cfg = simulate_config(
-        world=world, seed=seed, window=window, polygon=polygon, laps=laps,
-        direction=direction, noise=noise, scene=scene, resolution_deg=resolution_deg,
-    )  # fmt: skip
-    sim = simulate(cfg, seed=seed)
+def simulate_command(out: Path, config: SimConfig, *, seed: int = 0) -> Path:
+    """Simulate ``config`` with ``seed`` and write the log ``out``; return its path."""
+    sim = simulate(config, seed=seed)
     path = write_simulation(sim, out)
     log.info("wrote %s: %.1f s, %d records", path, sim.duration_s, len(sim.records))
     return path

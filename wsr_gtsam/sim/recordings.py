@@ -11,7 +11,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from wsr_gtsam.sim.cli import simulate_command
+from wsr_gtsam.sim.cli import simulate_command, simulate_config
 
 
 @dataclass(frozen=True)
@@ -40,9 +40,7 @@ class Recording:
 
     def make(self, directory: Path) -> Path:
         """Write this recording into ``directory``."""
-        return simulate_command(
-            directory / self.name,
-            seed=self.seed,
+        config = simulate_config(
             window=self.window,
             polygon=self.polygon,
             laps=self.laps,
@@ -51,6 +49,7 @@ class Recording:
             scene=self.scene,
             resolution_deg=self.resolution_deg,
         )
+        return simulate_command(directory / self.name, config, seed=self.seed)
 
 
 RECORDINGS: tuple[Recording, ...] = (
