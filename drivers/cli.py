@@ -1,73 +1,54 @@
-"""Typer sub-app for the drivers: ``record`` and ``teleop`` (the lead mounts it in ``wsr``)."""
+"""The bodies of ``wsr record`` and ``wsr teleop``: options → a recording (no printing).
+
+The ``wsr`` command line (``wsr_gtsam.cli``) declares the options, checks them
+and formats the returned summary; these functions only turn them into driver
+calls, so the hardware stack is imported only when one of them runs.
+"""
 
 from __future__ import annotations
 
-import logging
 from pathlib import Path
-from typing import Annotated
-
-import typer
 
 from drivers.base import BaseConfig
+from drivers.recorder import RecordingSummary
 from drivers.recorder import record as record_fn
 from drivers.teleop import teleop as teleop_fn
 
-app = typer.Typer(help="Record from the robot and drive it.", no_args_is_help=True)
-log = logging.getLogger(__name__)
 
-
-def _base_config(
-    left_id: int, right_id: int, baud: int, max_v: float, max_omega: float
+def base_config(
+    left_id: int = 1,
+    right_id: int = 2,
+    baud: int = 1_000_000,
+    max_v: float = 0.22,
+    max_omega: float = 2.84,
 ) -> BaseConfig:
+    """The base driver's settings from the command line's wheel IDs, baud rate and limits."""
     return BaseConfig(
         left_id=left_id, right_id=right_id, baudrate=baud, max_v=max_v, max_omega=max_omega
     )
 
 
-@app.command("record")
-def record_cmd(
-    out: Annotated[Path, typer.Argument(help="output .mcap")],
-    lidar: Annotated[str | None, typer.Option(help="RPLIDAR serial port")] = None,
-    base: Annotated[
-        str | None, typer.Option(help="Dynamixel bus serial port (OpenCR / U2D2)")
-    ] = None,
-    duration: Annotated[float | None, typer.Option(help="seconds; default: until Ctrl-C")] = None,
-    keys: Annotated[
-        bool, typer.Option("--teleop/--no-teleop", help="drive from the keyboard")
-    ] = False,
-    left_id: int = 1,
-    right_id: int = 2,
-    baud: int = 1_000_000,
-    max_v: float = 0.22,
-    max_omega: float = 2.84,
-) -> None:
-    """Record /scan, /odom, /cmd_vel and /tf_static to OUT (Ctrl-C ends it cleanly)."""
-    cfg = _base_config(left_id, right_id, baud, max_v, max_omega)
+def record_command(
+    out: Path,
+    *,
+    lidar: str | None,
+    base: str | None,
+    duration_s: float | None,
+    keys: bool,
+    config: BaseConfig,
+) -> RecordingSummary:
+    """Record to ``out`` (from the keyboard when ``keys``) until ``duration_s`` or Ctrl-C."""
     if keys:
         if base is None:
-            raise typer.BadParameter("--teleop needs --base")
+            raise ValueError("driving from the keyboard needs the base's port")
         summary = teleop_fn(
-            base, lidar_port=lidar, out_path=out, base_config=cfg, duration_s=duration
+            base, lidar_port=lidar, out_path=out, base_config=config, duration_s=duration_s
         )
-    else:
-        summary = record_fn(lidar, base, out, duration, base_config=cfg)
-    assert summary is not None
-    typer.echo(
-        f"{out}: {summary.duration_s:.1f} s, {summary.counts}, corrupt {summary.corrupt_packets}"
-    )
-    for g in summary.gaps:
-        end = "not back" if g.duration_s is None else f"{g.duration_s:.2f} s"
-        typer.echo(f"gap: {g.device} {end}")
+        assert summary is not None  # an out_path always gives a summary
+        return summary
+    return record_fn(lidar, base, out, duration_s, base_config=config)
 
 
-@app.command("teleop")
-def teleop_cmd(
-    base: Annotated[str, typer.Option(help="Dynamixel bus serial port")],
-    left_id: int = 1,
-    right_id: int = 2,
-    baud: int = 1_000_000,
-    max_v: float = 0.22,
-    max_omega: float = 2.84,
-) -> None:
+def teleop_command(base: str, *, config: BaseConfig) -> None:
     """Drive the robot from the keyboard without recording."""
-    teleop_fn(base, base_config=_base_config(left_id, right_id, baud, max_v, max_omega))
+    teleop_fn(base, base_config=config)

@@ -784,12 +784,19 @@ def record(
     if keys and base is None:
         raise typer.BadParameter("--teleop needs --base")
     _check_out_file(out, "OUT.mcap", make_parents=False)
-    from drivers.cli import record_cmd
+    from drivers.cli import base_config, record_command
 
-    record_cmd(
-        out, lidar=lidar, base=base, duration=duration, keys=keys, left_id=left_id,
-        right_id=right_id, baud=baud, max_v=max_v, max_omega=max_omega,
+    summary = record_command(
+        out, lidar=lidar, base=base, duration_s=duration, keys=keys,
+        config=base_config(left_id, right_id, baud, max_v, max_omega),
     )  # fmt: skip
+    _out().print(
+        f"{out}: {summary.duration_s:.1f} s, {summary.counts}, corrupt {summary.corrupt_packets}",
+        highlight=False, soft_wrap=True,
+    )  # fmt: skip
+    for g in summary.gaps:
+        end = "not back" if g.duration_s is None else f"{g.duration_s:.2f} s"
+        _out().print(f"gap: {g.device} {end}", highlight=False, soft_wrap=True)
 
 
 @app.command("teleop", short_help="Drive the robot from the keyboard.")
@@ -803,12 +810,9 @@ def teleop(
     max_omega: Annotated[float, typer.Option(help=_MAX_OMEGA)] = 2.84,
 ) -> None:
     """Drive the robot from the keyboard without recording."""
-    from drivers.cli import teleop_cmd
+    from drivers.cli import base_config, teleop_command
 
-    teleop_cmd(
-        base=base, left_id=left_id, right_id=right_id, baud=baud, max_v=max_v,
-        max_omega=max_omega,
-    )  # fmt: skip
+    teleop_command(base, config=base_config(left_id, right_id, baud, max_v, max_omega))
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -249,7 +249,7 @@ def test_cli_record_writes_a_log(
 ) -> None:
     from typer.testing import CliRunner
 
-    from drivers.cli import app
+    from wsr_gtsam.cli import app
 
     out = tmp_path / "cli.mcap"
     args = ["record", str(out), "--lidar", str(lidar_emu.link), "--base", str(base_emu.link)]
