@@ -1,0 +1,234 @@
+"""Ray-geometry rules both extraction paths share (package-private to ``core.scan``)."""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+
+import numpy as np
+
+from wsr_gtsam.config.schema import ScanConfig
+from wsr_gtsam.core.scan.records import _GLASS_TOL_M, INVALID_REASONS, LEFT, RIGHT, ScanPoints
+from wsr_gtsam.records import Mount, Scan
+from wsr_gtsam.types import FloatArray, IntArray
+
+
+def _stamp_name(scan: Scan) -> str:
+    return f"scan at stamp {scan.stamp_ns} ns"
+
+
+def _steeper_neighbour(
+    xyz: FloatArray, ray_index: IntArray, origin: FloatArray, row: int, side: int
+) -> int:
+    """Row of the adjacent ray (index ±1) that dips steeper from the laser on ``side``; −1: none.
+
+    Steeper: larger ``(z_laser − z)/lateral`` from the laser, so on a far face it
+    hits lower, or nearer. Both paths call this one function (equal by construction).
+    """
+    oy, oz = float(origin[1]), float(origin[2])
+
+    def dip(k: int) -> float:
+        lat = side * (float(xyz[k, 1]) - oy)
+        return (oz - float(xyz[k, 2])) / lat if lat > 0.0 else -math.inf
+
+    best, best_dip = -1, dip(row)
+    r0 = int(ray_index[row])
+    for k in (row - 1, row + 1):
+        if 0 <= k < len(ray_index) and abs(int(ray_index[k]) - r0) == 1:
+            d = dip(k)
+            if d > best_dip:
+                best, best_dip = k, d
+    return best
+
+
+def _profile_bias(z: float, top: float, config: ScanConfig) -> float:
+    """Signed bound (m) of how far from the face a far point at height ``z`` may lie.
+
+    Within ``top_edge_m`` below the ``top`` it may be on a bevelled or rounded
+    top edge, outward by up to ``top_edge_m`` − depth (a 45° chamfer of that size
+    bounds a rounded edge too); below ``bead_height_m`` it may be on a bead in
+    the glass corner, inward by up to the bead's height. Where both apply, the
+    larger; 0 in between.
+    """
+    out = config.top_edge_m - (top - z) if math.isfinite(top) else 0.0
+    out = max(out, 0.0)
+    inward = config.bead_height_m if z < config.bead_height_m else 0.0
+    if inward > out:
+        return -inward
+    return out
+
+
+def _below_band_face(
+    points: ScanPoints, row_top: int, side: int, lateral_top: float, config: ScanConfig
+) -> int:
+    """The face a far scan missed between two rays, from the top's steeper neighbour; −1 if none.
+
+    A far ray that cleared the top edge landed on the top (``row_top``, lateral
+    ``lateral_top``); the next steeper ray passes the face lower. A return of it
+    just below the band (above the glass plane), within a frame width inward of
+    the top point, is on the face (or on a bead at its foot).
+    """
+    if points.origin_m is None:
+        return -1
+    xyz = points.xyz
+    nb = _steeper_neighbour(xyz, points.ray_index, points.origin_m, row_top, side)
+    if nb < 0:
+        return -1
+    z = float(xyz[nb, 2])
+    lat = side * float(xyz[nb, 1])
+    lo = config.frame_band_m[0]
+    if not (-_GLASS_TOL_M <= z < lo) or lat <= 0.0:
+        return -1
+    if not (lateral_top - config.top_width_max_m <= lat <= lateral_top + config.cluster_gap_m):
+        return -1
+    return nb
+
+
+def _lone_ray_ok(points: ScanPoints, row: int, side: int, config: ScanConfig) -> bool:
+    """Is a lone band point a far frame's, by its steeper neighbour ray? (else: noise).
+
+    A far frame may give the band a single ray. Its steeper neighbour then meets
+    the same frame lower: at the same lateral distance (the face below the band)
+    or, when the lone ray is on the top, up to a frame width inward (the face
+    under the top's edge) — within 3 σ of the two rays' range noise; or it gives
+    no return because it reaches the glass before the face (one angular step
+    steeper, from the lone point's own dip).
+    """
+    if points.origin_m is None:
+        return False
+    xyz = points.xyz
+    nb = _steeper_neighbour(xyz, points.ray_index, points.origin_m, row, side)
+    if nb < 0:
+        # no return of it: consistent only if it reaches the glass before this face
+        step = points.angle_step_rad
+        oy, oz = float(points.origin_m[1]), float(points.origin_m[2])
+        lat_l = side * (float(xyz[row, 1]) - oy)
+        if not (math.isfinite(step) and 0.0 < step < 0.5 and lat_l > 0.0):
+            return False
+        dip = math.atan2(oz - float(xyz[row, 2]), lat_l)
+        return dip + step < 0.5 * math.pi and oz - lat_l * math.tan(dip + step) < -_GLASS_TOL_M
+    lat, lat_nb = side * float(xyz[row, 1]), side * float(xyz[nb, 1])
+    if lat_nb <= 0.0 or not (-_GLASS_TOL_M <= float(xyz[nb, 2]) < float(xyz[row, 2])):
+        return False
+    sig = _dot_sigma(xyz[[row, nb]], points.origin_m, config)
+    tol = 3.0 * float(np.hypot(sig[0], sig[1]))
+    return lat - config.top_width_max_m - tol <= lat_nb <= lat + tol
+
+
+def _behind_top(
+    points: ScanPoints, rows: IntArray | list[int], side: int, top: float, margin: float
+) -> list[bool]:
+    """Per row: does its steeper neighbour ray hit the frame's top at a nearer lateral distance?
+
+    A point on the inner face cannot: the steeper ray passes the window's inside
+    (nothing at frame height) and meets the face lower. A point whose steeper
+    neighbour lit the top nearer lies beyond the inner face — a mixed pixel at
+    the top's outer edge, or a surface past the frame.
+    """
+    if points.origin_m is None or not math.isfinite(top):
+        return [False] * len(rows)
+    xyz = points.xyz
+    out: list[bool] = []
+    for row in rows:
+        nb = _steeper_neighbour(xyz, points.ray_index, points.origin_m, int(row), side)
+        out.append(
+            nb >= 0
+            and side * float(xyz[nb, 1]) < side * float(xyz[int(row), 1])
+            and float(xyz[nb, 2]) >= top - margin
+        )
+    return out
+
+
+def _dot_sigma(xyz: FloatArray, origin: FloatArray | None, config: ScanConfig) -> FloatArray:
+    """Lateral σ (m) of each face point from its own ray: range noise along the ray, on ``|y|``.
+
+    σ_r = hypot(range_sigma_m, range_sigma_per_m·r) along a ray of range r; a
+    ray dipping below the horizontal moves the point laterally by cos φ of it
+    (on a vertical face: lateral / range). Without the laser's position the
+    range is taken as ``|y|`` and the ray as horizontal.
+    """
+    if origin is None:
+        r = np.abs(xyz[:, 1])
+        return np.asarray(np.hypot(config.range_sigma_m, config.range_sigma_per_m * r), float)
+    d = xyz - origin
+    r = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+    lat = np.abs(d[:, 1])
+    return np.asarray(np.hypot(config.range_sigma_m, config.range_sigma_per_m * r) * lat / r, float)
+
+
+def _is_dense(z: list[float], config: ScanConfig) -> bool:
+    """Is a cluster (its heights, m) a dense face: many points, some clearly below its top?
+
+    A cluster of the top's flat run alone (a low face seen from near: its face
+    rays below the band, the wide top lit by a dozen) has none below; it goes the
+    sparse way, where the face is looked for under the top's edge.
+    """
+    if len(z) < config.sparse_face_points:
+        return False
+    margin = config.sparse_top_margin_m
+    hi_cut = max(z) - margin
+    z_cut = _median_seq([v for v in z if v >= hi_cut]) - margin
+    return any(v < z_cut for v in z)
+
+
+def _learned_top(tops: dict[int, float], faces_y: dict[int, float], top_z_m: float) -> float:
+    """The top height for this scan's sparse faces: the nearer dense face's, else ``top_z_m``."""
+    seen = [
+        (faces_y[s], tops[s])
+        for s in (LEFT, RIGHT)
+        if math.isfinite(tops.get(s, math.nan)) and math.isfinite(faces_y[s])
+    ]
+    if seen:
+        return min(seen)[1]
+    return top_z_m
+
+
+# --------------------------------------------------------------------------- fast path
+# A scan is ~400 rays and its frame band ~20 points: numpy's per-call overhead, not
+# arithmetic, was the cost. The fast path hoists the per-geometry work (ray
+# directions through the mount, ray time offsets) into caches keyed by the scan
+# geometry, and runs the clustering of the few band points on plain floats. It
+# equals the reference above: exactly for the face selection, to rounding for the
+# point coordinates (tests/core/test_scan.py).
+
+
+@lru_cache(maxsize=64)
+def _ray_directions(
+    n: int, angle_min: float, angle_increment: float, rotation: tuple[float, float, float, float]
+) -> FloatArray:
+    """(n, 3) base_link direction of every ray: ``R @ (cos a, sin a, 0)``, read-only."""
+    a = angle_min + angle_increment * np.arange(n, dtype=np.int64)
+    R = Mount(rotation=rotation).matrix()
+    table = np.cos(a)[:, None] * R[:, 0] + np.sin(a)[:, None] * R[:, 1]
+    table.setflags(write=False)
+    return table
+
+
+@lru_cache(maxsize=64)
+def _ray_offsets_ns(n: int, time_increment: float) -> IntArray:
+    """(n,) instant of every ray after the scan stamp (ns), rounded as the reference does."""
+    offs = np.round(np.arange(n, dtype=np.int64) * (time_increment * 1e9)).astype(np.int64)
+    offs.setflags(write=False)
+    return offs
+
+
+def _invalid_counts(bad: FloatArray, range_min: float) -> dict[str, int]:
+    """Reasons of the rejected ranges, each counted once in INVALID_REASONS order."""
+    n_nan = int(np.count_nonzero(np.isnan(bad)))
+    n_inf = int(np.count_nonzero(np.isinf(bad)))
+    n_le0 = int(np.count_nonzero(bad <= 0.0))  # NaN never compares; −inf does
+    n_neg_inf = int(np.count_nonzero(bad == -np.inf))
+    # below range_min but positive: (r < range_min) minus (r ≤ 0), both counting −inf
+    below = max(0, int(np.count_nonzero(bad < range_min)) - n_le0)
+    nonpositive = n_le0 - n_neg_inf
+    # a finite, positive range ≥ range_min that was rejected lies above range_max
+    above = len(bad) - n_nan - n_inf - nonpositive - below
+    counts = (n_nan, n_inf, nonpositive, below, above)
+    return dict(zip(INVALID_REASONS, counts, strict=True))
+
+
+def _median_seq(values: list[float]) -> float:
+    """``np.median`` of a non-empty list of finite floats (the mean of the middle two)."""
+    s = sorted(values)
+    m = len(s) // 2
+    return s[m] if len(s) % 2 else (s[m - 1] + s[m]) / 2
