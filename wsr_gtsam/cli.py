@@ -37,7 +37,7 @@ app = typer.Typer(
     rich_markup_mode=None,  # plain help: flags show no "<bool>" and it prints fast
 )
 F = TypeVar("F", bound=Callable[..., Any])
-_state = {"debug": False}
+_state: dict[str, Any] = {"debug": False, "tally": None}
 PRESET_NAMES = ("default", "paper")  # wsr_gtsam.config.PRESETS, without importing it
 SOLVERS = ("isam2", "lm", "plain")
 SUMMARY_WIDTH = 80  # summary lines wrap between items at this width (or the terminal's)
@@ -65,6 +65,7 @@ def _errors(fn: F) -> F:
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         # repeated warnings: one line per kind with its count (at the end for batch runs)
         tally = WarningTally.install(defer=fn.__name__ not in ("live", "record", "teleop"))
+        _state["tally"] = tally
         try:
             return fn(*args, **kwargs)
         except WsrError as exc:
@@ -345,6 +346,8 @@ def _print_summary(result: Any) -> None:
     out.print(_wrapped("timings:", timing, sep=" "), highlight=False, soft_wrap=True)
     for w in result.warnings:
         err.print(f"[yellow]warning:[/] {w}", highlight=False, soft_wrap=True)
+    if isinstance(_state["tally"], WarningTally):
+        _state["tally"].forget(result.warnings)
     if result.paths is not None:
         out.print(f"results in {result.paths.out_dir}/", highlight=False, soft_wrap=True)
 

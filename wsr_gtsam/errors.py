@@ -6,6 +6,7 @@ from __future__ import annotations
 import collections
 import logging
 import re
+from collections.abc import Iterable
 
 
 class WsrError(Exception):
@@ -85,6 +86,17 @@ class WarningTally(logging.Filter):
         self.first.setdefault(kind, record)
         record.__dict__["_wsr_tally"] = show
         return show
+
+    def forget(self, messages: Iterable[str]) -> None:
+        """Drop tallied warnings whose text is one of ``messages`` (already shown another way).
+
+        A command that prints a result's own warnings calls this so that the
+        same text, also logged by the library, is not written twice.
+        """
+        shown = set(messages)
+        for kind in [k for k, rec in self.first.items() if rec.getMessage() in shown]:
+            del self.first[kind]
+            del self.counts[kind]
 
     def flush(self) -> None:
         """Write the tallied lines (once) and detach from the handlers."""

@@ -247,3 +247,24 @@ def test_too_much_lost_to_damage_is_an_error(fuzz_base: fz.Base, tmp_path: Path)
     """Four chunks of twelve lost, none adjacent: no long hole, but too little left."""
     msg = _error(_damage_chunks(fuzz_base, tmp_path, [1, 3, 5, 7]), "default")
     assert " messages lost (" in msg and "input.max_damage_lost_fraction" in msg
+
+
+def test_a_warning_the_command_printed_itself_is_not_logged_again(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """``forget`` drops a tallied warning whose exact text the command already showed."""
+    root = logging.getLogger()
+    h = logging.StreamHandler()
+    h.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+    root.addHandler(h)
+    try:
+        tally = WarningTally.install(defer=True)
+        lg = logging.getLogger("wsr_gtsam.test")
+        lg.warning("%s: recovered from damage: %d damaged chunk skipped", "a.mcap", 1)
+        lg.warning("odometry gap of 2.7 s: EKF restarted")
+        tally.forget(["a.mcap: recovered from damage: 1 damaged chunk skipped"])
+        tally.flush()
+    finally:
+        root.removeHandler(h)
+    lines = capsys.readouterr().err.splitlines()
+    assert lines == ["WARNING wsr_gtsam.test: odometry gap of 2.7 s: EKF restarted"]
