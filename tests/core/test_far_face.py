@@ -80,7 +80,13 @@ def test_every_far_face_dot_is_on_the_face_or_says_how_far_it_may_be(
 @pytest.mark.parametrize("height_m", [0.17, 0.21])
 @pytest.mark.parametrize(
     "profile",
-    [box_profile(height=0.012, width=0.06), box_profile(), bevel_profile()],
+    [
+        box_profile(height=0.012, width=0.06),
+        box_profile(),
+        bevel_profile(),
+        bead_profile(),
+        bead_profile(height=0.035, radius=0.0035),
+    ],
     ids=lambda p: f"{p.name}{max(z for _, z in p.points) * 1e3:.0f}",
 )
 def test_near_face_dots_are_on_the_face_or_say_how_far_they_may_be(
@@ -88,8 +94,8 @@ def test_near_face_dots_are_on_the_face_or_say_how_far_they_may_be(
 ) -> None:
     """The followed frame at 0.15–0.35 m: a low face gets two rays, its wide top a dozen.
 
-    (A bead at the face's foot is not covered here: the dense face takes its
-    lowest points, on the bead, with no bias bound.)
+    With a bead in the glass corner the lowest rays land on the bead, inward of
+    the face: the dense face must be taken above it.
     """
     cfg, mount = ScanConfig(), Mount(translation=(0.0, 0.0, height_m))
     bad: list[str] = []

@@ -174,6 +174,10 @@ class ScanConfig:
     # The widest frame top (façade profiles: 20–60 mm): a far ray landing on the
     # top lies outward of the face by up to this much, so it is never taken as face.
     top_width_max_m: float = 0.06
+    # A dense face's points below bead_height_m may lie on a bead in the glass corner,
+    # inward of the face: with at least this many face points above that zone the
+    # face is taken from those alone (core/scan/reference.py, _dense_face).
+    near_face_min_points: int = 2
 
 
 @dataclass(frozen=True)
@@ -255,6 +259,13 @@ class WindowGraphConfig:
     # far-face dots, an error common to one group that the independent dot noise cannot
     # show (core/window/systematic.py). Reported σ only: the estimate is unchanged.
     edge_disagreement: bool = True
+    # An edge whose near-face dots all fell outside the gate together was misplaced,
+    # not its dots: the near dots (range ≤ far_side_m) no edge gated, lying within
+    # recentre_m of one edge's line, are searched for a common offset held by at
+    # least recentre_min_dots of them; there the edge's gate is centred for those
+    # dots (core/window/assemble.py, associate). 0: off.
+    recentre_m: float = 0.3
+    recentre_min_dots: int = 30
 
 
 @dataclass(frozen=True)

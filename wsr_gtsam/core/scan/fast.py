@@ -122,7 +122,7 @@ def _sparse_face_seq(
 
 
 def _face_of_cluster_seq(
-    lateral: list[float], z: list[float], tol: float, margin: float
+    lateral: list[float], z: list[float], tol: float, margin: float, floor: float = -math.inf
 ) -> tuple[list[int], float, float]:
     """``_face_of_cluster`` on lists (same steps, same order of float operations)."""
     n = len(z)
@@ -132,13 +132,19 @@ def _face_of_cluster_seq(
     third = max(1, n // 3)
     if not 0 < len(lowest) < third:
         lowest = sorted(range(n), key=z.__getitem__)[:third]
+    lowest = [i for i in lowest if z[i] >= floor]
+    if not lowest:  # all on the bead: the lowest third of the points above it
+        up = [i for i in range(n) if z[i] >= floor]
+        lowest = sorted(up, key=z.__getitem__)[: max(1, len(up) // 3)]
+    if not lowest:
+        return [], float("nan"), float("nan")
     y_face = _median_seq([lateral[i] for i in lowest])
     dev = [abs(v - y_face) for v in lateral]
-    near = sorted(d for d in dev if d <= tol)
+    near = sorted(dev[i] for i in range(n) if dev[i] <= tol and z[i] >= floor)
     # np.quantile(near, 0.5, method="lower") is the element at floor((n − 1)/2)
     sigma = 1.4826 * near[(len(near) - 1) // 2] if near else tol
     tol = min(tol, max(3.0 * sigma, _MIN_FACE_TOL_M))
-    on_face = [d <= tol for d in dev]
+    on_face = [dev[i] <= tol and z[i] >= floor for i in range(n)]
     beyond = [z[i] for i in range(n) if lateral[i] > y_face + tol]
     z_top = float("nan")
     if beyond:
@@ -149,6 +155,18 @@ def _face_of_cluster_seq(
     if not idx:
         return idx, float("nan"), z_top
     return idx, _median_seq([lateral[i] for i in idx]), z_top
+
+
+def _dense_face_seq(
+    lateral: list[float], z: list[float], config: ScanConfig
+) -> tuple[list[int], float, float]:
+    """``_dense_face`` on lists: the dense face above the glass corner's bead zone if it can."""
+    tol, margin = config.face_tolerance_m, config.sparse_top_margin_m
+    if min(z) < config.bead_height_m:
+        face, y_face, top = _face_of_cluster_seq(lateral, z, tol, margin, config.bead_height_m)
+        if len(face) >= config.near_face_min_points:
+            return face, y_face, top
+    return _face_of_cluster_seq(lateral, z, tol, margin)
 
 
 def frame_face_points(
@@ -192,9 +210,7 @@ def frame_face_points(
     for side, (members, c_lat) in clusters.items():
         if dense[side]:
             c_z = [band_z[m] for m in members]
-            face, y_face, tops[side] = _face_of_cluster_seq(
-                c_lat, c_z, config.face_tolerance_m, config.sparse_top_margin_m
-            )
+            face, y_face, tops[side] = _dense_face_seq(c_lat, c_z, config)
             if face:
                 picked[side] = [band_i[members[f]] for f in face]
                 face_y[side] = y_face

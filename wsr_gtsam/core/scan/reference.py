@@ -148,7 +148,7 @@ def _sparse_face(
 
 
 def _face_of_cluster(
-    lateral: FloatArray, z: FloatArray, tol: float, margin: float
+    lateral: FloatArray, z: FloatArray, tol: float, margin: float, floor: float = -math.inf
 ) -> tuple[IntArray, float, float]:
     """Indices of the vertical-face points of one cluster, the face's ``|y|`` and the top's z.
 
@@ -160,6 +160,7 @@ def _face_of_cluster(
     as that top are dropped: near the edge the top is within ``tol`` of the face
     but lies outward of it. The top's height is the median z of those points
     beyond (NaN without any): what far faces are told apart from their top by.
+    Points below ``floor`` (m, z) neither seed nor join the face (``_dense_face``).
     """
     # The lowest third, not half: far away the face has few rays and the top many.
     # Fewer points than that clearly below the top's flat run are the face alone
@@ -168,15 +169,23 @@ def _face_of_cluster(
     below = np.flatnonzero(z < float(np.median(z[high])) - margin)
     third = max(1, len(z) // 3)
     lowest = below if 0 < len(below) < third else np.argsort(z, kind="stable")[:third]
+    # points below ``floor`` (a bead's zone, see ``_dense_face``) are never the face
+    above = z >= floor
+    lowest = lowest[above[lowest]]
+    if len(lowest) == 0:  # all on the bead: the lowest third of the points above it
+        up = np.flatnonzero(above)
+        lowest = up[np.argsort(z[up], kind="stable")[: max(1, len(up) // 3)]]
+    if len(lowest) == 0:
+        return np.zeros(0, dtype=np.int64), float("nan"), float("nan")
     y_face = float(np.median(lateral[lowest]))
     dev = np.abs(lateral - y_face)
     # Shrink the tolerance to the face's own spread (MAD): on clean data a top
     # point a few mm outward of the edge must not pass as face.
     # The lower median: with two points, one face and one top, it is the face's 0.
-    near = dev[dev <= tol]
+    near = dev[(dev <= tol) & above]
     sigma = 1.4826 * float(np.quantile(near, 0.5, method="lower")) if len(near) else tol
     tol = min(tol, max(3.0 * sigma, _MIN_FACE_TOL_M))
-    on_face = dev <= tol
+    on_face = (dev <= tol) & above
     beyond = lateral > y_face + tol
     z_top = float("nan")
     if np.any(beyond):
@@ -186,6 +195,26 @@ def _face_of_cluster(
     if len(idx) == 0:
         return idx, float("nan"), z_top
     return idx, float(np.median(lateral[idx])), z_top
+
+
+def _dense_face(
+    lateral: FloatArray, z: FloatArray, config: ScanConfig
+) -> tuple[IntArray, float, float]:
+    """The face of a dense cluster, taken above the glass corner's bead zone when it can.
+
+    A gasket or sealant bead in the glass corner stands inward of the inner face
+    up to its height (``scan.bead_height_m`` bounds it). The near face's lowest
+    rays land on it, and a face taken from the lowest points would be read
+    inward of the true one. So ``_face_of_cluster`` is run on the points above
+    that zone when at least ``scan.near_face_min_points`` of the face lie there;
+    a low face with fewer keeps the whole cluster.
+    """
+    tol, margin = config.face_tolerance_m, config.sparse_top_margin_m
+    if float(np.min(z)) < config.bead_height_m:
+        face, y_face, top = _face_of_cluster(lateral, z, tol, margin, config.bead_height_m)
+        if len(face) >= config.near_face_min_points:
+            return face, y_face, top
+    return _face_of_cluster(lateral, z, tol, margin)
 
 
 def frame_face_points_reference(
@@ -224,9 +253,7 @@ def frame_face_points_reference(
     dense = {s: _is_dense(z[rows].tolist(), config) for s, (rows, _) in clusters.items()}
     for side, (rows, lateral) in clusters.items():
         if dense[side]:
-            face, y_face, tops[side] = _face_of_cluster(
-                lateral, z[rows], config.face_tolerance_m, config.sparse_top_margin_m
-            )
+            face, y_face, tops[side] = _dense_face(lateral, z[rows], config)
             if len(face):
                 picked[side], face_y[side] = rows[face], y_face
                 bias[side] = [0.0] * len(face)

@@ -597,6 +597,9 @@ def associate(
     gate_m: float,
     *,
     margin_m: float = 0.05,
+    near: BoolArray | None = None,
+    recentre_m: float = 0.0,
+    recentre_min_dots: int = 30,
 ) -> tuple[IntArray, FloatArray]:
     """Nearest edge of each dot that faces its ray; −1 when none is within ``gate_m``.
 
@@ -606,6 +609,12 @@ def associate(
     edge (within ``margin_m`` of its ends). Among those, the smallest distance
     to the segment wins. Returns the edge index and the signed line distance
     (m, positive outside) of each dot to its edge.
+
+    With ``near`` (the dots of the followed frame, ≈ 0.2 m from the laser) and
+    ``recentre_m > gate_m``, an edge whose near dots all lie out of the gate
+    at one common offset keeps them (``recentred_gates``): those dots are gated
+    about that offset instead, and their returned distance is taken from it, so
+    the robust weights let them pull the misplaced edge (or path) back.
     """
     m = len(corners)
     nxt = np.roll(corners, -1, axis=0)
@@ -620,10 +629,46 @@ def associate(
     dist = np.hypot(signed, over)
     ray = dots_xy - origins_xy
     facing = (ray @ nrm.T) > 0.0
-    ok = facing & (over <= margin_m) & (dist <= gate_m)
+    onto = facing & (over <= margin_m)
+    ok = onto & (dist <= gate_m)
+    shift = np.zeros((len(dots_xy), m))
+    if near is not None and recentre_m > gate_m and m:
+        lost = np.asarray(near, dtype=bool) & ~ok.any(axis=1)
+        offset = recentred_gates(signed, onto & lost[:, None], gate_m, recentre_m, recentre_min_dots)
+        moved = lost[:, None] & onto & (offset[None, :] != 0.0)
+        shift = np.where(moved, offset[None, :], 0.0)
+        dist = np.hypot(signed - shift, over)
+        ok = ok | (moved & (dist <= gate_m))
     dist = np.where(ok, dist, np.inf)
     edge = np.argmin(dist, axis=1) if m else np.zeros(len(dots_xy), dtype=np.int64)
     best = dist[np.arange(len(dots_xy)), edge]
     edge = np.where(np.isfinite(best), edge, -1).astype(np.int64)
-    r = np.where(edge >= 0, signed[np.arange(len(dots_xy)), np.clip(edge, 0, None)], np.nan)
+    rows, cols = np.arange(len(dots_xy)), np.clip(edge, 0, None)
+    r = np.where(edge >= 0, signed[rows, cols] - shift[rows, cols], np.nan)
     return edge, r
+
+
+def recentred_gates(
+    signed: FloatArray, candidate: BoolArray, gate_m: float, reach_m: float, min_dots: int
+) -> FloatArray:
+    """Per edge, the common offset (m, + outside) of its ungated near dots; 0 where none.
+
+    ``signed`` (D, M): each dot's signed distance to each edge's line;
+    ``candidate`` (D, M): the dot faces the edge, projects onto it and no edge
+    gated it. Among the candidates within ``reach_m`` of an edge, the densest
+    interval of width ``2·gate_m`` is that edge's offset (their median) when it
+    holds ``min_dots`` or more: near-face dots that miss their edge together,
+    by one offset, come from an edge (or a stretch of path) that is misplaced,
+    while clutter and stray returns scatter.
+    """
+    out = np.zeros(signed.shape[1])
+    for j in range(signed.shape[1]):
+        r = signed[candidate[:, j], j]
+        r = np.sort(r[np.abs(r) <= reach_m])
+        if len(r) < min_dots:
+            continue
+        end = np.searchsorted(r, r + 2.0 * gate_m, side="right")
+        i = int(np.argmax(end - np.arange(len(r))))
+        if end[i] - i >= min_dots:
+            out[j] = float(np.median(r[i : end[i]]))
+    return out

@@ -280,7 +280,11 @@ def _associate_stage(
     full[:n] = poses_of(values, n)
     xy = dots.world(full, mount_lateral_of(values), mount_rotation_of(values))
     orig = compose_points(full[dots.key], dots.origin)
-    edge_of, r = associate(xy, orig, run.model.corners(values), gate)
+    wc = run.config.window
+    edge_of, r = associate(
+        xy, orig, run.model.corners(values), gate, near=dots.range_m <= wc.far_side_m,
+        recentre_m=wc.recentre_m, recentre_min_dots=wc.recentre_min_dots,
+    )  # fmt: skip
     edge_of = np.where(in_stage, edge_of, -1)
     sigma = dot_sigmas(dots, run.config, edge_of, r)
     return edge_of, irls_weights(r, edge_of >= 0, sigma, run.config), sigma
