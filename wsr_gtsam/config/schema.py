@@ -178,6 +178,9 @@ class ScanConfig:
     # inward of the face: with at least this many face points above that zone the
     # face is taken from those alone (core/scan/reference.py, _dense_face).
     near_face_min_points: int = 2
+    # ... for a sparse face (too few rays for the dense rule) only when it is this near:
+    # the followed frame (core/scan/rules.py, _above_bead)
+    near_face_max_m: float = 0.5
 
 
 @dataclass(frozen=True)

@@ -19,6 +19,7 @@ from wsr_gtsam.core.scan.records import (
     ScanPoints,
 )
 from wsr_gtsam.core.scan.rules import (
+    _above_bead,
     _behind_top,
     _below_band_face,
     _dot_sigma,
@@ -228,6 +229,7 @@ def frame_face_points(
         behind = _behind_top(points, rows, side, top, margin)
         face, y_face = _sparse_face_seq(c_lat, c_z, margin, top, behind)
         if face:
+            face, y_face = _above_bead(face, c_lat, c_z, y_face, config)
             picked[side] = [rows[f] for f in face]
             face_y[side] = y_face
             bias[side] = [_profile_bias(c_z[f], top, config) for f in face]

@@ -19,6 +19,7 @@ from wsr_gtsam.core.scan.records import (
     ScanPoints,
 )
 from wsr_gtsam.core.scan.rules import (
+    _above_bead,
     _behind_top,
     _below_band_face,
     _dot_sigma,
@@ -269,6 +270,10 @@ def frame_face_points_reference(
         behind = np.array(_behind_top(points, rows, side, top, margin), dtype=bool)
         face, y_face = _sparse_face(lateral, z[rows], margin, top, behind)
         if len(face):
+            kept, y_face = _above_bead(
+                face.tolist(), lateral.tolist(), z[rows].tolist(), y_face, config
+            )
+            face = np.asarray(kept, dtype=np.int64)
             picked[side], face_y[side] = rows[face], y_face
             bias[side] = [_profile_bias(float(v), top, config) for v in z[rows[face]]]
             if not math.isfinite(top_learned) and np.sum(z[rows] >= top - margin) >= 2:

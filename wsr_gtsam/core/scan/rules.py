@@ -156,6 +156,27 @@ def _dot_sigma(xyz: FloatArray, origin: FloatArray | None, config: ScanConfig) -
     return np.asarray(np.hypot(config.range_sigma_m, config.range_sigma_per_m * r) * lat / r, float)
 
 
+def _above_bead(
+    face: list[int], lateral: list[float], z: list[float], y_face: float, config: ScanConfig
+) -> tuple[list[int], float]:
+    """A sparse near face's points above the glass corner's bead zone, and their median ``|y|``.
+
+    A bead in the glass corner stands inward of the face up to its height
+    (``bead_height_m`` bounds it): a near face (``y_face`` within
+    ``near_face_max_m``) with too few rays for the dense rule (a dark frame's
+    dropouts) is read inward when its lowest rays land on the bead. With at
+    least ``near_face_min_points`` of the face above that zone those alone are
+    the face; else ``face`` and ``y_face`` as they are (its bead-zone points carry
+    their bias bound). ``face`` indexes ``lateral`` and ``z`` (m).
+    """
+    if not y_face <= config.near_face_max_m:
+        return face, y_face
+    up = [i for i in face if z[i] >= config.bead_height_m]
+    if len(up) == len(face) or len(up) < config.near_face_min_points:
+        return face, y_face
+    return up, _median_seq([lateral[i] for i in up])
+
+
 def _is_dense(z: list[float], config: ScanConfig) -> bool:
     """Is a cluster (its heights, m) a dense face: many points, some clearly below its top?
 
