@@ -30,6 +30,48 @@ def test_associate_respects_facing_and_gate() -> None:
     assert e2[0] == -1
 
 
+def _short_edge_seen_off_by(offset_m: float, n: int = 60) -> tuple[np.ndarray, ...]:
+    """A 3.9 × 1.4 m window; the near dots of its short right edge lie ``offset_m`` outside.
+
+    As when the path along a long edge was overestimated: every near dot of the
+    short edge misses the edge together, by one offset.
+    """
+    c = np.array([[0, 0], [1.4, 0], [1.4, 3.9], [0, 3.9]], dtype=float)
+    rng = np.random.default_rng(3)
+    y = np.linspace(0.2, 3.7, n)
+    right = np.stack([1.4 + offset_m + rng.normal(0, 0.002, n), y], axis=1)
+    bottom = np.stack([np.linspace(0.2, 1.2, n), rng.normal(0, 0.002, n)], axis=1)
+    dots = np.concatenate([right, bottom])
+    origins = np.concatenate([right - np.array([0.2, 0.0]), bottom + np.array([0.0, 0.2])])
+    return c, dots, origins
+
+
+def test_near_dots_that_miss_their_edge_together_keep_it() -> None:
+    c, dots, origins = _short_edge_seen_off_by(0.15)
+    near = np.ones(len(dots), dtype=bool)
+    plain, _ = wa.associate(dots, origins, c, gate_m=0.1)
+    assert np.all(plain[:60] == -1) and np.all(plain[60:] == 0)  # the short edge loses them
+    edge, r = wa.associate(dots, origins, c, gate_m=0.1, near=near, recentre_m=0.3)
+    assert np.all(edge[:60] == 1) and np.all(edge[60:] == 0)
+    # measured from the common offset, so the robust weights keep them as inliers
+    assert np.all(np.abs(r[:60]) < 0.01)
+    np.testing.assert_allclose(wa.recentred_gates(
+        np.stack([dots[:60, 0] - 1.4], axis=1), np.ones((60, 1), bool), 0.1, 0.3, 30
+    ), [0.15], atol=0.002)  # fmt: skip
+
+
+def test_scattered_stray_dots_do_not_move_a_gate() -> None:
+    c, dots, origins = _short_edge_seen_off_by(0.0)
+    rng = np.random.default_rng(4)
+    stray = np.stack([1.4 + rng.uniform(0.11, 0.3, 40), rng.uniform(0.2, 3.7, 40)], axis=1)
+    dots2 = np.concatenate([dots, stray])
+    orig2 = np.concatenate([origins, stray - [0.2, 0.0]])
+    near = np.ones(len(dots2), dtype=bool)
+    edge, _ = wa.associate(dots2, orig2, c, gate_m=0.03, near=near, recentre_m=0.3)
+    assert np.all(edge[:120] == np.r_[np.ones(60), np.zeros(60)])
+    assert np.all(edge[120:] == -1)  # 40 dots spread over 0.19 m hold no 2-gate interval of 30
+
+
 @pytest.mark.parametrize("grouped", [True, False])
 def test_a_live_refresh_over_all_keyframes_builds_the_batch_graph(grouped: bool) -> None:
     """Same factors, same keys, same error at the same values as the batch solve's round."""

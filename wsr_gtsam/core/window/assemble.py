@@ -634,7 +634,9 @@ def associate(
     shift = np.zeros((len(dots_xy), m))
     if near is not None and recentre_m > gate_m and m:
         lost = np.asarray(near, dtype=bool) & ~ok.any(axis=1)
-        offset = recentred_gates(signed, onto & lost[:, None], gate_m, recentre_m, recentre_min_dots)
+        offset = recentred_gates(
+            signed, onto & lost[:, None], gate_m, recentre_m, recentre_min_dots
+        )
         moved = lost[:, None] & onto & (offset[None, :] != 0.0)
         shift = np.where(moved, offset[None, :], 0.0)
         dist = np.hypot(signed - shift, over)
