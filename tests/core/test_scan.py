@@ -105,7 +105,7 @@ def test_face_is_the_vertical_part_of_the_nearest_cluster() -> None:
     clutter = [[0, 2.0, 0.01], [0, 2.01, 0.02]]  # a room wall's foot, far away
     glass_below = [[0, 0.1, -0.02]]
     fp = frame_face_points(_points_from(face + top + clutter + glass_below), ScanConfig())
-    assert len(fp) == 4  # the 5 mm point lies in the glass corner's bead zone
+    assert len(fp) == 5
     np.testing.assert_allclose(fp.y, 0.15)
     assert set(fp.side.tolist()) == {LEFT}
     assert fp.face_y_m[LEFT] == pytest.approx(0.15)

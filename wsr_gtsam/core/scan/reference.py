@@ -20,6 +20,7 @@ from wsr_gtsam.core.scan.records import (
 )
 from wsr_gtsam.core.scan.rules import (
     _above_bead,
+    _bead_seen,
     _behind_top,
     _below_band_face,
     _dot_sigma,
@@ -213,7 +214,9 @@ def _dense_face(
     tol, margin = config.face_tolerance_m, config.sparse_top_margin_m
     if float(np.min(z)) < config.bead_height_m:
         face, y_face, top = _face_of_cluster(lateral, z, tol, margin, config.bead_height_m)
-        if len(face) >= config.near_face_min_points:
+        if len(face) >= config.near_face_min_points and _bead_seen(
+            lateral.tolist(), z.tolist(), face.tolist(), y_face, config
+        ):
             return face, y_face, top
     return _face_of_cluster(lateral, z, tol, margin)
 

@@ -8,7 +8,14 @@ from functools import lru_cache
 import numpy as np
 
 from wsr_gtsam.config.schema import ScanConfig
-from wsr_gtsam.core.scan.records import _GLASS_TOL_M, INVALID_REASONS, LEFT, RIGHT, ScanPoints
+from wsr_gtsam.core.scan.records import (
+    _GLASS_TOL_M,
+    _MIN_FACE_TOL_M,
+    INVALID_REASONS,
+    LEFT,
+    RIGHT,
+    ScanPoints,
+)
 from wsr_gtsam.records import Mount, Scan
 from wsr_gtsam.types import FloatArray, IntArray
 
@@ -175,6 +182,31 @@ def _above_bead(
     if len(up) == len(face) or len(up) < config.near_face_min_points:
         return face, y_face
     return up, _median_seq([lateral[i] for i in up])
+
+
+def _bead_seen(
+    lateral: list[float], z: list[float], face: list[int], y_face: float, config: ScanConfig
+) -> bool:
+    """Do a dense cluster's points below the bead zone lie inward of its face above it?
+
+    ``face`` (indices into ``lateral``/``z``, m) is the face taken above
+    ``bead_height_m`` at ``|y|`` = ``y_face``. The cluster's points below that
+    height within ``bead_height_m`` inward of it (a gasket or sealant bead in
+    the glass corner) are a bead when their median lies inward of the face by
+    more than twice the face's own spread over their count's root: on a plain
+    face they are face points, and dropping them only loses data.
+    """
+    low = [
+        lateral[i] - y_face
+        for i in range(len(z))
+        if z[i] < config.bead_height_m
+        and -config.bead_height_m - config.face_tolerance_m <= lateral[i] - y_face
+        and lateral[i] - y_face <= config.face_tolerance_m
+    ]
+    if not low:
+        return False
+    spread = 1.4826 * _median_seq([abs(lateral[i] - y_face) for i in face])
+    return _median_seq(low) < -max(2.0 * spread / math.sqrt(len(low)), _MIN_FACE_TOL_M)
 
 
 def _is_dense(z: list[float], config: ScanConfig) -> bool:
