@@ -175,8 +175,9 @@ class ScanConfig:
     # top lies outward of the face by up to this much, so it is never taken as face.
     top_width_max_m: float = 0.06
     # A dense face's points below bead_height_m may lie on a bead in the glass corner,
-    # inward of the face: with at least this many face points above that zone the
-    # face is taken from those alone (core/scan/reference.py, _dense_face).
+    # inward of the face: where they lie inward of the face above, and at least this
+    # many face points are above that zone, the face is taken from those alone
+    # (core/scan/reference.py, _dense_face).
     near_face_min_points: int = 2
     # ... for a sparse face (too few rays for the dense rule) only when it is this near:
     # the followed frame (core/scan/rules.py, _above_bead)

@@ -208,8 +208,9 @@ def _dense_face(
     up to its height (``scan.bead_height_m`` bounds it). The near face's lowest
     rays land on it, and a face taken from the lowest points would be read
     inward of the true one. So ``_face_of_cluster`` is run on the points above
-    that zone when at least ``scan.near_face_min_points`` of the face lie there;
-    a low face with fewer keeps the whole cluster.
+    that zone when at least ``scan.near_face_min_points`` of the face lie there
+    and the points below lie inward of it (``rules._bead_seen``); a low face
+    with fewer, or a plain face, keeps the whole cluster.
     """
     tol, margin = config.face_tolerance_m, config.sparse_top_margin_m
     if float(np.min(z)) < config.bead_height_m:
