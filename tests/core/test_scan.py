@@ -307,3 +307,34 @@ def test_fast_extraction_equals_reference_on_a_bundled_recording() -> None:
         top.update(fast)
         n_faces += len(fast)
     assert n_faces > 3 * len(scans)  # the recording's scans do see the frame
+
+
+def _gasket_face(n_face: int) -> list[list[float]]:
+    """A near face at |y| = 0.2 m (right side) with a gasket lip in the glass corner.
+
+    ``n_face`` points on the face above the lip's 7 mm, two on the lip (inward by
+    4 and 6 mm, below 8 mm) and the frame's top.
+    """
+    face = [[0, -0.2, 0.010 + 0.004 * k] for k in range(n_face)]
+    lip = [[0, -0.194, 0.004], [0, -0.196, 0.0065]]
+    top = [[0, -0.2 - d, 0.03] for d in (0.004, 0.01, 0.02, 0.03)] if n_face > 2 else []
+    return face + lip + top
+
+
+@pytest.mark.parametrize("n_face", [2, 4])  # sparse and dense near faces
+def test_a_near_face_is_read_above_the_gasket_in_the_glass_corner(n_face: int) -> None:
+    pts = _points_from(_gasket_face(n_face))
+    top = 0.03  # the frame's top, as the dense faces of earlier scans showed it
+    fp = frame_face_points(pts, ScanConfig(), top)
+    ref = frame_face_points_reference(pts, ScanConfig(), top)
+    np.testing.assert_array_equal(ref.xyz, fp.xyz)
+    assert fp.face_y_m[RIGHT] == pytest.approx(0.2)
+    np.testing.assert_allclose(np.abs(fp.y), 0.2)
+    assert len(fp) == n_face
+
+
+def test_a_plain_near_face_keeps_its_lowest_points() -> None:
+    face = [[0, -0.2, z] for z in (0.004, 0.0065, 0.01, 0.014, 0.018)]
+    top = [[0, -0.2 - d, 0.03] for d in (0.004, 0.01, 0.02, 0.03)]
+    fp = frame_face_points(_points_from(face + top), ScanConfig())
+    assert len(fp) == 5 and fp.face_y_m[RIGHT] == pytest.approx(0.2)
