@@ -19,6 +19,8 @@ from wsr_gtsam.core.scan.records import (
     ScanPoints,
 )
 from wsr_gtsam.core.scan.rules import (
+    _above_bead,
+    _bead_seen,
     _behind_top,
     _below_band_face,
     _dot_sigma,
@@ -122,7 +124,7 @@ def _sparse_face_seq(
 
 
 def _face_of_cluster_seq(
-    lateral: list[float], z: list[float], tol: float, margin: float
+    lateral: list[float], z: list[float], tol: float, margin: float, floor: float = -math.inf
 ) -> tuple[list[int], float, float]:
     """``_face_of_cluster`` on lists (same steps, same order of float operations)."""
     n = len(z)
@@ -132,13 +134,19 @@ def _face_of_cluster_seq(
     third = max(1, n // 3)
     if not 0 < len(lowest) < third:
         lowest = sorted(range(n), key=z.__getitem__)[:third]
+    lowest = [i for i in lowest if z[i] >= floor]
+    if not lowest:  # all on the bead: the lowest third of the points above it
+        up = [i for i in range(n) if z[i] >= floor]
+        lowest = sorted(up, key=z.__getitem__)[: max(1, len(up) // 3)]
+    if not lowest:
+        return [], float("nan"), float("nan")
     y_face = _median_seq([lateral[i] for i in lowest])
     dev = [abs(v - y_face) for v in lateral]
-    near = sorted(d for d in dev if d <= tol)
+    near = sorted(dev[i] for i in range(n) if dev[i] <= tol and z[i] >= floor)
     # np.quantile(near, 0.5, method="lower") is the element at floor((n − 1)/2)
     sigma = 1.4826 * near[(len(near) - 1) // 2] if near else tol
     tol = min(tol, max(3.0 * sigma, _MIN_FACE_TOL_M))
-    on_face = [d <= tol for d in dev]
+    on_face = [dev[i] <= tol and z[i] >= floor for i in range(n)]
     beyond = [z[i] for i in range(n) if lateral[i] > y_face + tol]
     z_top = float("nan")
     if beyond:
@@ -149,6 +157,20 @@ def _face_of_cluster_seq(
     if not idx:
         return idx, float("nan"), z_top
     return idx, _median_seq([lateral[i] for i in idx]), z_top
+
+
+def _dense_face_seq(
+    lateral: list[float], z: list[float], config: ScanConfig
+) -> tuple[list[int], float, float]:
+    """``_dense_face`` on lists: the dense face above the glass corner's bead zone if it can."""
+    tol, margin = config.face_tolerance_m, config.sparse_top_margin_m
+    if min(z) < config.bead_height_m:
+        face, y_face, top = _face_of_cluster_seq(lateral, z, tol, margin, config.bead_height_m)
+        if len(face) >= config.near_face_min_points and _bead_seen(
+            lateral, z, face, y_face, config
+        ):
+            return face, y_face, top
+    return _face_of_cluster_seq(lateral, z, tol, margin)
 
 
 def frame_face_points(
@@ -192,9 +214,7 @@ def frame_face_points(
     for side, (members, c_lat) in clusters.items():
         if dense[side]:
             c_z = [band_z[m] for m in members]
-            face, y_face, tops[side] = _face_of_cluster_seq(
-                c_lat, c_z, config.face_tolerance_m, config.sparse_top_margin_m
-            )
+            face, y_face, tops[side] = _dense_face_seq(c_lat, c_z, config)
             if face:
                 picked[side] = [band_i[members[f]] for f in face]
                 face_y[side] = y_face
@@ -212,6 +232,7 @@ def frame_face_points(
         behind = _behind_top(points, rows, side, top, margin)
         face, y_face = _sparse_face_seq(c_lat, c_z, margin, top, behind)
         if face:
+            face, y_face = _above_bead(face, c_lat, c_z, y_face, config)
             picked[side] = [rows[f] for f in face]
             face_y[side] = y_face
             bias[side] = [_profile_bias(c_z[f], top, config) for f in face]

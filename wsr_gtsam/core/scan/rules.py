@@ -8,7 +8,14 @@ from functools import lru_cache
 import numpy as np
 
 from wsr_gtsam.config.schema import ScanConfig
-from wsr_gtsam.core.scan.records import _GLASS_TOL_M, INVALID_REASONS, LEFT, RIGHT, ScanPoints
+from wsr_gtsam.core.scan.records import (
+    _GLASS_TOL_M,
+    _MIN_FACE_TOL_M,
+    INVALID_REASONS,
+    LEFT,
+    RIGHT,
+    ScanPoints,
+)
 from wsr_gtsam.records import Mount, Scan
 from wsr_gtsam.types import FloatArray, IntArray
 
@@ -154,6 +161,52 @@ def _dot_sigma(xyz: FloatArray, origin: FloatArray | None, config: ScanConfig) -
     r = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
     lat = np.abs(d[:, 1])
     return np.asarray(np.hypot(config.range_sigma_m, config.range_sigma_per_m * r) * lat / r, float)
+
+
+def _above_bead(
+    face: list[int], lateral: list[float], z: list[float], y_face: float, config: ScanConfig
+) -> tuple[list[int], float]:
+    """A sparse near face's points above the glass corner's bead zone, and their median ``|y|``.
+
+    A bead in the glass corner stands inward of the face up to its height
+    (``bead_height_m`` bounds it): a near face (``y_face`` within
+    ``near_face_max_m``) with too few rays for the dense rule (a dark frame's
+    dropouts) is read inward when its lowest rays land on the bead. With at
+    least ``near_face_min_points`` of the face above that zone those alone are
+    the face; else ``face`` and ``y_face`` as they are (its bead-zone points carry
+    their bias bound). ``face`` indexes ``lateral`` and ``z`` (m).
+    """
+    if not y_face <= config.near_face_max_m:
+        return face, y_face
+    up = [i for i in face if z[i] >= config.bead_height_m]
+    if len(up) == len(face) or len(up) < config.near_face_min_points:
+        return face, y_face
+    return up, _median_seq([lateral[i] for i in up])
+
+
+def _bead_seen(
+    lateral: list[float], z: list[float], face: list[int], y_face: float, config: ScanConfig
+) -> bool:
+    """Do a dense cluster's points below the bead zone lie inward of its face above it?
+
+    ``face`` (indices into ``lateral``/``z``, m) is the face taken above
+    ``bead_height_m`` at ``|y|`` = ``y_face``. The cluster's points below that
+    height within ``bead_height_m`` inward of it (a gasket or sealant bead in
+    the glass corner) are a bead when their median lies inward of the face by
+    more than twice the face's own spread over their count's root: on a plain
+    face they are face points, and dropping them only loses data.
+    """
+    low = [
+        lateral[i] - y_face
+        for i in range(len(z))
+        if z[i] < config.bead_height_m
+        and -config.bead_height_m - config.face_tolerance_m <= lateral[i] - y_face
+        and lateral[i] - y_face <= config.face_tolerance_m
+    ]
+    if not low:
+        return False
+    spread = 1.4826 * _median_seq([abs(lateral[i] - y_face) for i in face])
+    return _median_seq(low) < -max(2.0 * spread / math.sqrt(len(low)), _MIN_FACE_TOL_M)
 
 
 def _is_dense(z: list[float], config: ScanConfig) -> bool:
