@@ -255,6 +255,13 @@ class WindowGraphConfig:
     # far-face dots, an error common to one group that the independent dot noise cannot
     # show (core/window/systematic.py). Reported σ only: the estimate is unchanged.
     edge_disagreement: bool = True
+    # The batch's stages before the last as a fixed-lag smoother (core/window/stages.py):
+    # at most about this many keyframes optimised per stage, the older ones marginalised;
+    # 0: every stage re-solves its whole prefix from scratch (cost quadratic in the drive).
+    stage_window_keyframes: int = 150
+    # ... and a block of keyframes re-associated and rebuilt only once what places its
+    # dots (its poses, the window's corners, the mount) moved more than this (m)
+    stage_reassociate_m: float = 0.001
 
 
 @dataclass(frozen=True)

@@ -50,6 +50,7 @@ from wsr_gtsam.core.window.assemble import (
     window_prior,
 )
 from wsr_gtsam.core.window.loops import measure_loops
+from wsr_gtsam.core.window.stages import FixedLagStages
 from wsr_gtsam.core.window.model import (
     KEY_C,
     KEY_G,
@@ -176,6 +177,15 @@ def solve_window_graph(
     weights = np.zeros(len(problem.dots))
     n_done = 0
     stages = _stage_ends(run.edges, wc.stage_m, N, wc.stage_max_step_m)
+    lag: FixedLagStages | None = None
+    if wc.stage_window_keyframes > 0 and len(stages) > 1:
+        # the stages before the last as a fixed-lag smoother (stages.py): linear in the drive
+        lag = FixedLagStages(run, values, poses_all, wc.stage_window_keyframes)
+        for n in stages[:-1]:
+            iterations += lag.advance(n, coarse, wc.initial_gate_m)
+        stats.rounds += lag.counts.stages
+        n_done = lag.n
+        stages = stages[-1:]
     for si, n in enumerate(stages):
         extend_bias_segments(values, run.gyro, n)
         extend_keyframes(values, poses_all, run.edges, run.gyro, n_done if n_done > 0 else n, n)
@@ -187,7 +197,14 @@ def solve_window_graph(
         poses_all[:n] = poses_of(values, n)
         n_done = n
     t_solve = time.perf_counter() - t_start
-    return _result(run, values, graph, edge_of, weights, stats, iterations, t_start, t_solve)
+    result = _result(run, values, graph, edge_of, weights, stats, iterations, t_start, t_solve)
+    if lag is not None:
+        c = lag.counts
+        result.stats.update(
+            stage_solves=c.stages, stage_rebuilt_blocks=c.rebuilt_blocks,
+            stage_max_active=c.max_active, stage_marginalised=c.marginalised,
+        )  # fmt: skip
+    return result
 
 
 def prepare_batch(
