@@ -155,9 +155,16 @@ def test_paper_switches_off_calibration_and_gyro(lap: Synth) -> None:
     assert res.gyro_bias.shape == (0,)
 
 
-def test_grouped_and_separate_factors_solve_alike(lap: Synth, solved: wb.WindowGraphResult) -> None:
-    """Same problem with and without keyframe grouping: the same window to 0.05 mm."""
+def test_grouped_and_separate_factors_solve_alike(lap: Synth) -> None:
+    """Same problem with and without keyframe grouping: the same window to 0.05 mm.
+
+    Both with the stages re-solved from scratch, so that only the grouping
+    differs: the fixed-lag stages start the last stage elsewhere, and from there
+    round-off in a differently grouped graph can flip a dot at its gate (≈ 0.07 mm
+    here; tests/core/window/test_window_stages.py compares the stagings).
+    """
     cfg = default_config()
+    cfg = dataclasses.replace(cfg, window=dataclasses.replace(cfg.window, stage_window_keyframes=0))
     init = _rot_corners(lap.corners, 0.03, (0.02, -0.01))
     b = wb.solve_window_graph(
         problem_of(lap),
@@ -165,6 +172,6 @@ def test_grouped_and_separate_factors_solve_alike(lap: Synth, solved: wb.WindowG
         initial_kind="rectangle",
         initial_corners=init,
     )
-    a = solved
+    a = wb.solve_window_graph(problem_of(lap), cfg, initial_kind="rectangle", initial_corners=init)
     assert a.stats["factors"] < b.stats["factors"]
     np.testing.assert_allclose(a.shape.corners, b.shape.corners, atol=5e-5)

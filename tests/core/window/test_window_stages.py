@@ -1,4 +1,4 @@
-"""The batch's stages as a fixed-lag smoother (``core.window.stages``) against re-solving each prefix."""
+"""The batch's stages as a fixed-lag smoother (``core.window.stages``) vs re-solved prefixes."""
 
 from __future__ import annotations
 
@@ -37,7 +37,7 @@ CONVERGED = wa.lm_params(100, 1e-12)  # to compare graphs, not where LM happened
 def _scratch_stages(
     problem: WindowProblem, cfg: Config, init: np.ndarray, params: object = COARSE
 ) -> list[np.ndarray]:
-    """Each stage but the last re-solved over its whole prefix (the reference): keyframes, corners."""
+    """Each stage but the last re-solved over its whole prefix (the reference): poses, corners."""
     run, values, poses = wb.prepare_batch(problem, cfg, "rectangle", init)
     wc = cfg.window
     stages = wb._stage_ends(run.edges, wc.stage_m, len(poses), wc.stage_max_step_m)
@@ -96,7 +96,7 @@ def test_without_a_lag_each_stage_is_the_from_scratch_stage(lap: Synth) -> None:
 
 
 def test_each_keyframes_factors_are_built_once_when_nothing_moves(two_laps: Synth) -> None:
-    """An infinite tolerance: every keyframe's factors built exactly once, the old part summarised."""
+    """Infinite tolerance: each keyframe's factors built exactly once, the old part summarised."""
     W = 40
     cfg = _config(stage_window_keyframes=W, stage_reassociate_m=np.inf)
     problem = problem_of(two_laps)
@@ -141,7 +141,11 @@ def test_the_lagged_stages_track_the_from_scratch_ones(two_laps: Synth) -> None:
     ps, pe = full.poses[s], full.poses[e]
     c, sn = np.cos(ps[2]), np.sin(ps[2])
     d = pe[:2] - ps[:2]
-    rel = (c * d[0] + sn * d[1], -sn * d[0] + c * d[1], float(np.angle(np.exp(1j * (pe[2] - ps[2])))))
+    rel = (
+        c * d[0] + sn * d[1],
+        -sn * d[0] + c * d[1],
+        float(np.angle(np.exp(1j * (pe[2] - ps[2])))),
+    )
     looped = dataclasses.replace(problem, loops=(LoopMeasurement(s, e, rel, np.eye(3) * 1e-6),))
     _, lag_loop = _lag_stages(looped, cfg, _start(two_laps))
     assert lag_loop.counts.late_loops == 1 and lag_loop.counts.dropped_loops == 0

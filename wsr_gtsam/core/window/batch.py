@@ -50,7 +50,6 @@ from wsr_gtsam.core.window.assemble import (
     window_prior,
 )
 from wsr_gtsam.core.window.loops import measure_loops
-from wsr_gtsam.core.window.stages import FixedLagStages
 from wsr_gtsam.core.window.model import (
     KEY_C,
     KEY_G,
@@ -78,6 +77,7 @@ from wsr_gtsam.core.window.problem import (
     odometry_edges,
     problem_of_run,
 )
+from wsr_gtsam.core.window.stages import FixedLagStages
 from wsr_gtsam.core.window.systematic import edge_disagreement_sigma, propagate_edge_offsets
 from wsr_gtsam.errors import EstimationError
 from wsr_gtsam.types import BoolArray, FloatArray, IntArray
@@ -178,11 +178,13 @@ def solve_window_graph(
     n_done = 0
     stages = _stage_ends(run.edges, wc.stage_m, N, wc.stage_max_step_m)
     lag: FixedLagStages | None = None
+    t_stages = 0.0
     if wc.stage_window_keyframes > 0 and len(stages) > 1:
         # the stages before the last as a fixed-lag smoother (stages.py): linear in the drive
         lag = FixedLagStages(run, values, poses_all, wc.stage_window_keyframes)
         for n in stages[:-1]:
             iterations += lag.advance(n, coarse, wc.initial_gate_m)
+        t_stages = time.perf_counter() - t_start
         stats.rounds += lag.counts.stages
         n_done = lag.n
         stages = stages[-1:]
@@ -201,7 +203,8 @@ def solve_window_graph(
     if lag is not None:
         c = lag.counts
         result.stats.update(
-            stage_solves=c.stages, stage_rebuilt_blocks=c.rebuilt_blocks,
+            stages_s=t_stages, stage_solves=c.stages, stage_iterations=c.iterations,
+            stage_rebuilt_blocks=c.rebuilt_blocks,
             stage_max_active=c.max_active, stage_marginalised=c.marginalised,
         )  # fmt: skip
     return result

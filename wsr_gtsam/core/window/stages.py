@@ -51,7 +51,7 @@ from wsr_gtsam.core.window.assemble import (
     predict_pose,
 )
 from wsr_gtsam.core.window.factors import block_factor, dot_summary_factor, odometry_factor
-from wsr_gtsam.core.window.model import KEY_M, KEY_R, B, X, mount_lateral_of, mount_rotation_of
+from wsr_gtsam.core.window.model import B, X, mount_lateral_of, mount_rotation_of
 from wsr_gtsam.core.window.problem import AnchoredDots
 from wsr_gtsam.types import FloatArray, IntArray
 
@@ -109,7 +109,7 @@ def _copy_value(dst: gtsam.Values, src: gtsam.Values, key: int) -> None:
 def _take(dots: AnchoredDots, idx: IntArray) -> AnchoredDots:
     """The dots ``idx`` (indices) of ``dots``, every per-dot array taken alike."""
     parts = {f.name: getattr(dots, f.name) for f in dataclasses.fields(dots)}
-    return AnchoredDots(**{k: None if v is None else v[idx] for k, v in parts.items()})
+    return AnchoredDots(**{k: None if v is None else v[idx] for k, v in parts.items()})  # type: ignore[arg-type]
 
 
 class FixedLagStages:
@@ -129,7 +129,7 @@ class FixedLagStages:
         self.window = max(int(window_keyframes), 1)
         self.slide = max(self.window // 3, 1)
         cfg = run.config.window
-        self.block = max(int(cfg.factor_block_keyframes), 1) if run.grouped else 1
+        self.block = max(int(cfg.factor_block_keyframes), 1)
         self.tol_m = float(cfg.stage_reassociate_m)
         self.mount = cfg.calibrate_mount
         self.rotation = cfg.calibrate_mount_rotation
@@ -146,7 +146,9 @@ class FixedLagStages:
         self.links: list[gtsam.NonlinearFactor] = []  # odometry edges between blocks
         self.fixed: list[gtsam.NonlinearFactor] = []  # priors, bias walks, loops
         self.summary: list[gtsam.NonlinearFactor] = []
-        self._seen: set[Signature] = set()
+        self._seen: set[Signature] = set()  # loops added
+        self._schedule = self._fixed_schedule()
+        self._next_fixed = 0
 
     # ------------------------------------------------------------------ stages
 
@@ -162,7 +164,9 @@ class FixedLagStages:
         extend_bias_segments(values, run.gyro, n)
         for k in range(n_old, n):
             if k > 0 and n_old > 0:
-                self.poses[k] = predict_pose(self.poses[k - 1], run.edges[k - 1], values, run.gyro, k - 1)
+                self.poses[k] = predict_pose(
+                    self.poses[k - 1], run.edges[k - 1], values, run.gyro, k - 1
+                )
             values.insert(X(k), gtsam.Pose2(*self.poses[k]))
         self._add_fixed(n)
         if n_old > 0:
@@ -206,7 +210,9 @@ class FixedLagStages:
 
     def _mount_state(self) -> FloatArray:
         rot = mount_rotation_of(self.values)
-        return np.concatenate([[mount_lateral_of(self.values)], np.zeros(3) if rot is None else rot])
+        return np.concatenate(
+            [[mount_lateral_of(self.values)], np.zeros(3) if rot is None else rot]
+        )
 
     def _moved(self, blk: _Block) -> bool:
         """Has what places this block's dots moved beyond the tolerance since it was built?"""
@@ -270,27 +276,48 @@ class FixedLagStages:
         out = [self._odometry(a) for a in range(blk.a, blk.a + n_odo)]
         for k in range(blk.a, blk.b):
             for j, rows in terms.get(k, []):
-                out.append(dot_summary_factor(model, X(k), j, rows, None, self.mount, self.rotation))
+                out.append(
+                    dot_summary_factor(model, X(k), j, rows, None, self.mount, self.rotation)
+                )
         return out
+
+    def _fixed_schedule(self) -> list[tuple[int, gtsam.NonlinearFactor]]:
+        """Every prior and bias walk of the whole drive with the stage it enters, in order.
+
+        ``assemble.fixed_factors`` of a prefix is a prefix-closed subset of the
+        whole drive's: a factor enters once all its keyframes and bias segments
+        exist (a segment exists from the stage after its first edge's keyframe).
+        """
+        run = self.run
+        N = len(run.problem.key_stamps_ns)
+        problem = dataclasses.replace(run.problem, loops=())
+        g = fixed_factors(problem, run.config, run.edges, run.gyro, N, grouped=True)
+        g.push_back(run.window_prior)
+        if run.config.window.calibrate_mount_rotation:
+            g.add(mount_rotation_prior(run.config))
+        seg_entry: dict[int, int] = {}
+        if run.gyro is not None and len(run.gyro.segment):
+            top = np.maximum.accumulate(np.asarray(run.gyro.segment, dtype=np.int64))
+            for i in range(int(top[-1]) + 1):
+                a = int(np.searchsorted(top, i))
+                seg_entry[i] = 1 if a == 0 else a + 2
+
+        def entry(key: int) -> int:
+            sym = gtsam.Symbol(key)
+            ch = chr(sym.chr())
+            if ch == "x":
+                return int(sym.index()) + 1
+            return seg_entry.get(int(sym.index()), 1) if ch == "b" else 1
+
+        out = [(max(entry(q) for q in _keys(g.at(i))), g.at(i)) for i in range(g.size())]
+        return sorted(out, key=lambda t: t[0])  # stable: the order of fixed_factors
 
     def _add_fixed(self, n: int) -> None:
         """The priors, bias walks and loops of keyframes < n not added before."""
         run = self.run
-        problem = dataclasses.replace(run.problem, loops=())
-        g = fixed_factors(problem, run.config, run.edges, run.gyro, n, grouped=True)
-        if not self._seen:
-            g.push_back(run.window_prior)
-            if run.config.window.calibrate_mount_rotation:
-                g.add(mount_rotation_prior(run.config))
-        count: dict[tuple[str, tuple[int, ...]], int] = {}
-        for i in range(g.size()):
-            f = g.at(i)
-            key = (type(f).__name__, _keys(f))
-            count[key] = count.get(key, -1) + 1
-            sig: Signature = (*key, count[key])
-            if sig not in self._seen:
-                self._seen.add(sig)
-                self.fixed.append(f)
+        while self._next_fixed < len(self._schedule) and self._schedule[self._next_fixed][0] <= n:
+            self.fixed.append(self._schedule[self._next_fixed][1])
+            self._next_fixed += 1
         for li, lp in enumerate(run.problem.loops):
             sig = ("loop", (lp.s, lp.e), li)
             if lp.s >= n or lp.e >= n or sig in self._seen:

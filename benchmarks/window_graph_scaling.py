@@ -1,0 +1,172 @@
+"""The batch window graph's time against the drive's length: staged from scratch vs fixed lag.
+
+On simulated paper-window logs (``benchmarks.pipeline.make_log``: 30 Hz
+odometry, 10 Hz scans, seed 1) of 3, 10 and 30 laps, the problem
+``wsr optimize`` hands the window graph (estimator pass, frame-dot anchoring,
+loops re-measured by the frame) is built once per log, then
+``solve_window_graph`` runs on it with ``window.stage_window_keyframes = 0``
+(every stage re-solves its prefix from scratch: the code before the fixed-lag
+stages) and with the shipped default (150: ``core/window/stages.py``),
+interleaved, the order alternating between repeats. Per row: wall and process
+CPU seconds (medians), the stages before the last and the last stage (its
+association rounds, the full LM and the marginals), LM iterations, and the
+answer's gap between the two: sides, corners, keyframe positions. The fitted
+exponent is the slope of log time against log keyframes (least squares over
+the sizes run).
+
+    .venv/bin/python -m benchmarks.window_graph_scaling [--laps 3,10,30] [--repeats 3]
+
+prints Markdown and writes ``benchmarks/results/window_graph_scaling.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import platform
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.pipeline import fitted_exponent, make_log
+from benchmarks.provenance import code_version
+from wsr_gtsam.config import Config, preset
+from wsr_gtsam.core.window import WindowProblem
+from wsr_gtsam.core.window.batch import WindowGraphResult, solve_window_graph
+from wsr_gtsam.core.window.loops import measure_loops
+from wsr_gtsam.core.window.problem import problem_of_run
+from wsr_gtsam.io.log import LogReader
+from wsr_gtsam.pipeline import mount_from, run_records
+
+MODES = {"from scratch (0)": 0, "fixed lag (150)": 150}
+
+
+def problem_of_log(path: Path, cfg: Config) -> WindowProblem:
+    """The window problem ``wsr optimize`` solves for ``path`` (as ``solve_for_estimator``)."""
+    with LogReader(path, cfg.topics) as reader:
+        mount, _ = mount_from(cfg, reader.mount)
+        est, tracker, _ = run_records(reader.records(), cfg, mount)
+    estimate = est.finish(None)
+    tracker.require_faces()
+    problem = problem_of_run(est, tracker)
+    if cfg.loops.verify_with_frame and cfg.loops.frame_loop_factors:
+        loops = measure_loops(problem, estimate.loops, cfg)
+        problem = dataclasses.replace(problem, loops=tuple(loops))
+    return problem
+
+
+def timed(problem: WindowProblem, cfg: Config) -> tuple[float, float, WindowGraphResult]:
+    """Wall and process CPU seconds of one ``solve_window_graph``, and its result."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    res = solve_window_graph(problem, cfg)
+    return time.perf_counter() - t0, time.process_time() - c0, res
+
+
+def gap_mm(a: WindowGraphResult, b: WindowGraphResult) -> tuple[float, float, float]:
+    """Largest side, corner and keyframe-position difference between two answers (mm)."""
+    side = float(np.max(np.abs(a.shape.sides_m - b.shape.sides_m)))
+    corner = float(np.max(np.linalg.norm(a.shape.corners - b.shape.corners, axis=1)))
+    pose = float(np.max(np.linalg.norm(a.poses[:, :2] - b.poses[:, :2], axis=1)))
+    return 1e3 * side, 1e3 * corner, 1e3 * pose
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description="window graph time against keyframes")
+    ap.add_argument("--laps", default="3,10,30")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats-long", type=int, default=2, help="repeats at 30 laps and more")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument(
+        "--out",
+        default=str(Path(__file__).resolve().parent / "results" / "window_graph_scaling.md"),
+    )
+    a = ap.parse_args()
+    base = preset("default")
+    laps_list = [int(x) for x in a.laps.split(",") if x]
+    rows: list[dict[str, object]] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for laps in laps_list:
+            problem = problem_of_log(make_log(Path(tmp) / f"l{laps}.mcap", laps, a.seed), base)
+            reps = a.repeats if laps < 30 else a.repeats_long
+            runs: dict[str, list[tuple[float, float, WindowGraphResult]]] = {m: [] for m in MODES}
+            for r in range(reps):
+                order = list(MODES) if r % 2 == 0 else list(MODES)[::-1]
+                for m in order:
+                    wc = dataclasses.replace(base.window, stage_window_keyframes=MODES[m])
+                    runs[m].append(timed(problem, dataclasses.replace(base, window=wc)))
+            ref = runs[next(iter(MODES))][0][2]
+            for m, rs in runs.items():
+                res = rs[0][2]
+                st = res.stats
+                wall = statistics.median(x[0] for x in rs)
+                cpu = statistics.median(x[1] for x in rs)
+                stages_s = statistics.median(float(x[2].stats.get("stages_s", 0.0)) for x in rs)
+                row = {
+                    "mode": m, "laps": laps, "keyframes": len(res.poses),
+                    "dots": len(problem.dots), "wall": wall, "cpu": cpu,
+                    "stages": stages_s if MODES[m] else float("nan"),
+                    "iterations": int(st["iterations"]),
+                    "stage_iterations": int(st.get("stage_iterations", 0)),
+                    "gap": gap_mm(ref, res), "repeats": reps,
+                }  # fmt: skip
+                rows.append(row)
+                print(_row(row), flush=True)
+    text = _report(rows, a.seed)
+    print(text)
+    Path(a.out).write_text(text)
+
+
+def _row(r: dict[str, object]) -> str:
+    side, corner, pose = r["gap"]  # type: ignore[misc]
+    n = int(r["keyframes"])  # type: ignore[call-overload]
+    wall, cpu, stages = float(r["wall"]), float(r["cpu"]), float(r["stages"])  # type: ignore[arg-type]
+    st = "–" if np.isnan(stages) else f"{stages:.2f}"
+    return (
+        f"| {r['mode']} | {r['laps']} | {n} | {r['dots']} | {r['repeats']} | {wall:.2f} | "
+        f"{cpu:.2f} | {1e3 * cpu / n:.1f} | {st} | {r['iterations']} | "
+        f"{side:.4f} | {corner:.4f} | {pose:.4f} |"
+    )
+
+
+def _report(rows: list[dict[str, object]], seed: int) -> str:
+    head = (
+        "| stages | laps | keyframes | dots | repeats | wall s | CPU s | CPU ms/keyframe | "
+        "stages before the last s | LM iterations | Δ sides mm | Δ corners mm | Δ keyframes mm |\n"
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"
+    )
+    lines = [
+        "# Window graph time against the drive's length",
+        "",
+        f"Code {code_version()}; {platform.processor() or platform.machine()}, "
+        f"{os.cpu_count()} cores shared with other jobs (load average "
+        f"{os.getloadavg()[0]:.1f} at the end), "
+        f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS', 'unset')}. "
+        f"Simulated paper-window logs (seed {seed}, 30 Hz odometry, 10 Hz scans), "
+        "`default` preset; `solve_window_graph` on the problem `wsr optimize` builds, both "
+        "stagings in the same process, interleaved, medians of the repeats "
+        "(`python -m benchmarks.window_graph_scaling`). Δ: the answer's largest gap to the "
+        "from-scratch staging's on the same log.",
+        "",
+        head,
+        *[_row(r) for r in rows],
+        "",
+        "Fitted exponent of time against keyframes (t ∝ N^p, all sizes run):",
+        "",
+        "| stages | wall | CPU |",
+        "| --- | --- | --- |",
+    ]
+    for m in MODES:
+        sel = [r for r in rows if r["mode"] == m]
+        n = [float(r["keyframes"]) for r in sel]  # type: ignore[arg-type]
+        w = fitted_exponent(n, [float(r["wall"]) for r in sel])  # type: ignore[arg-type]
+        c = fitted_exponent(n, [float(r["cpu"]) for r in sel])  # type: ignore[arg-type]
+        lines.append(f"| {m} | {w:.2f} | {c:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    main()
