@@ -4,8 +4,11 @@ What the pipeline runs after the estimator (``solve_for_estimator``). Over
 growing prefixes of the path (``stage_m``, at most ``stage_max_step_m`` of new
 path per stage) each stage predicts its new keyframes by the calibrated
 odometry and gyro, associates the dots with the window's edges and solves by
-Levenberg–Marquardt; the last stage repeats the association ``rounds`` times
-with a gate shrinking from ``initial_gate_m`` to ``gate_m``. Over a whole log
+Levenberg–Marquardt; the stages before the last as a fixed-lag smoother
+(``stages.py``, ``stage_window_keyframes``; 0: each prefix re-solved from
+scratch). The last stage solves the whole graph from that estimate, repeating
+the association ``rounds`` times with a gate shrinking from
+``initial_gate_m`` to ``gate_m``. Over a whole log
 the EKF drifts beyond any association gate, hence the stages. The initial
 window is ``shape.fit_window`` on the near-side dots of the first lap, placed
 by gyro dead reckoning. σ come from the joint marginals plus a systematic

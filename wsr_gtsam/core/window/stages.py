@@ -11,7 +11,8 @@ smoother over the stages instead:
   in blocks of ``window.factor_block_keyframes`` keyframes;
 * a block is re-associated and rebuilt only when what places its dots moved by
   more than ``window.stage_reassociate_m`` since it was built (its keyframes,
-  the window's corners, the mount variables);
+  the window's corners, the mount variables); the dots associated in one pass
+  share each edge's profile-bias term among themselves (``assemble.dot_sigmas``);
 * once more than ``window.stage_window_keyframes`` plus a third of it are
   active, the factors on the oldest blocks are linearised at the current
   solution and their keyframes and bias segments eliminated (Schur
@@ -137,7 +138,7 @@ class FixedLagStages:
         dots = run.problem.dots
         self._order = np.argsort(dots.key, kind="stable")
         self._starts = np.searchsorted(dots.key[self._order], np.arange(N + 1))
-        self._range = dots.range_m
+        self._lever = np.linalg.norm(dots.offset, axis=1)  # turning a keyframe moves its dots
         self.counts = StageCounts(builds=np.zeros(N, dtype=np.int64))
         self.n = 0  # keyframes entered
         self.k0 = 0  # keyframes < k0 are in the summary
@@ -202,7 +203,7 @@ class FixedLagStages:
         while a < n:
             b = min((a // self.block + 1) * self.block, n)
             idx = self._order[self._starts[a] : self._starts[b]]
-            lever = float(self._range[idx].max()) if len(idx) else 0.0
+            lever = float(self._lever[idx].max()) if len(idx) else 0.0
             empty = np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0)
             out.append(_Block(a, b, idx, lever, [], *empty, last_edge=b < n))
             a = b
