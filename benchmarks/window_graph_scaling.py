@@ -6,13 +6,12 @@ odometry, 10 Hz scans, seed 1) of 3, 10 and 30 laps, the problem
 loops re-measured by the frame) is built once per log, then
 ``solve_window_graph`` runs on it with ``window.stage_window_keyframes = 0``
 (every stage re-solves its prefix from scratch: the code before the fixed-lag
-stages) and with the shipped default (150: ``core/window/stages.py``),
-interleaved, the order alternating between repeats. Per row: wall and process
-CPU seconds (medians), the stages before the last and the last stage (its
-association rounds, the full LM and the marginals), LM iterations, and the
-answer's gap between the two: sides, corners, keyframe positions. The fitted
-exponent is the slope of log time against log keyframes (least squares over
-the sizes run).
+stages) and with the shipped default (150: ``core/window/stages.py``), every
+size and both stagings once per round, the order alternating between rounds.
+Per row: wall and process CPU seconds (medians), the stages before the last
+(wall), LM iterations, and the answer's gap to the from-scratch staging's:
+sides, corners, keyframe positions. The fitted exponent is the slope of log
+time against log keyframes (least squares over the sizes run).
 
     .venv/bin/python -m benchmarks.window_graph_scaling [--laps 3,10,30] [--repeats 3]
 
@@ -87,34 +86,41 @@ def main() -> None:
     a = ap.parse_args()
     base = preset("default")
     laps_list = [int(x) for x in a.laps.split(",") if x]
-    rows: list[dict[str, object]] = []
+    problems: dict[int, WindowProblem] = {}
     with tempfile.TemporaryDirectory() as tmp:
         for laps in laps_list:
-            problem = problem_of_log(make_log(Path(tmp) / f"l{laps}.mcap", laps, a.seed), base)
-            reps = a.repeats if laps < 30 else a.repeats_long
-            runs: dict[str, list[tuple[float, float, WindowGraphResult]]] = {m: [] for m in MODES}
-            for r in range(reps):
-                order = list(MODES) if r % 2 == 0 else list(MODES)[::-1]
-                for m in order:
-                    wc = dataclasses.replace(base.window, stage_window_keyframes=MODES[m])
-                    runs[m].append(timed(problem, dataclasses.replace(base, window=wc)))
-            ref = runs[next(iter(MODES))][0][2]
-            for m, rs in runs.items():
-                res = rs[0][2]
-                st = res.stats
-                wall = statistics.median(x[0] for x in rs)
-                cpu = statistics.median(x[1] for x in rs)
-                stages_s = statistics.median(float(x[2].stats.get("stages_s", 0.0)) for x in rs)
-                row = {
-                    "mode": m, "laps": laps, "keyframes": len(res.poses),
-                    "dots": len(problem.dots), "wall": wall, "cpu": cpu,
-                    "stages": stages_s if MODES[m] else float("nan"),
-                    "iterations": int(st["iterations"]),
-                    "stage_iterations": int(st.get("stage_iterations", 0)),
-                    "gap": gap_mm(ref, res), "repeats": reps,
-                }  # fmt: skip
-                rows.append(row)
-                print(_row(row), flush=True)
+            problems[laps] = problem_of_log(
+                make_log(Path(tmp) / f"l{laps}.mcap", laps, a.seed), base
+            )
+    runs: dict[tuple[int, str], list[tuple[float, float, WindowGraphResult]]] = {}
+    for r in range(max(a.repeats, a.repeats_long)):
+        # every size and both stagings in each round, so that the machine's load
+        # falls alike on all of them; the order alternates between rounds
+        for laps in laps_list:
+            if r >= (a.repeats if laps < 30 else a.repeats_long):
+                continue
+            for m in list(MODES) if r % 2 == 0 else list(MODES)[::-1]:
+                wc = dataclasses.replace(base.window, stage_window_keyframes=MODES[m])
+                cfg = dataclasses.replace(base, window=wc)
+                runs.setdefault((laps, m), []).append(timed(problems[laps], cfg))
+                print(f"round {r}: {laps} laps, {m}: {runs[laps, m][-1][1]:.2f} s CPU", flush=True)
+    rows: list[dict[str, object]] = []
+    for laps in laps_list:
+        ref = runs[laps, next(iter(MODES))][0][2]
+        for m in MODES:
+            rs = runs[laps, m]
+            res = rs[0][2]
+            st = res.stats
+            stages_s = statistics.median(float(x[2].stats.get("stages_s", 0.0)) for x in rs)
+            row = {
+                "mode": m, "laps": laps, "keyframes": len(res.poses),
+                "dots": len(problems[laps].dots), "wall": statistics.median(x[0] for x in rs),
+                "cpu": statistics.median(x[1] for x in rs),
+                "stages": stages_s if MODES[m] else float("nan"),
+                "iterations": int(st["iterations"]),
+                "gap": gap_mm(ref, res), "repeats": len(rs),
+            }  # fmt: skip
+            rows.append(row)
     text = _report(rows, a.seed)
     print(text)
     Path(a.out).write_text(text)
@@ -147,7 +153,8 @@ def _report(rows: list[dict[str, object]], seed: int) -> str:
         f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS', 'unset')}. "
         f"Simulated paper-window logs (seed {seed}, 30 Hz odometry, 10 Hz scans), "
         "`default` preset; `solve_window_graph` on the problem `wsr optimize` builds, both "
-        "stagings in the same process, interleaved, medians of the repeats "
+        "stagings in the same process, every size and staging once per round (the order "
+        "alternating), medians of the rounds "
         "(`python -m benchmarks.window_graph_scaling`). Δ: the answer's largest gap to the "
         "from-scratch staging's on the same log.",
         "",
