@@ -52,6 +52,7 @@ from wsr_gtsam.core.window.assemble import (
     signed_to_edges,
     window_prior,
 )
+from wsr_gtsam.core.window.levenberg import levenberg_marquardt
 from wsr_gtsam.core.window.loops import measure_loops
 from wsr_gtsam.core.window.model import (
     KEY_C,
@@ -274,9 +275,10 @@ def _solve_stage(
         gate = wc.initial_gate_m * (g_lo / max(wc.initial_gate_m, 1e-9)) ** frac
         edge_of, weights, sigma = _associate_stage(run, values, poses_all, n, gate, in_stage)
         graph = run.round_graph(base, odo_terms, edge_of, weights, sigma, n)
-        opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-        values = opt.optimize()
-        iterations += opt.iterations()
+        # GTSAM's LM, driven from Python: its Python factors then see these values
+        # without a copy of the whole drive per call (levenberg.py)
+        values, its = levenberg_marquardt(graph, values, params)
+        iterations += its
         changed = int(np.sum(prev_edge != edge_of)) if prev_edge is not None else len(dots)
         prev_edge = edge_of
         stats.rounds += 1

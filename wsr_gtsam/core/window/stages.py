@@ -52,6 +52,7 @@ from wsr_gtsam.core.window.assemble import (
     predict_pose,
 )
 from wsr_gtsam.core.window.factors import block_factor, dot_summary_factor, odometry_factor
+from wsr_gtsam.core.window.levenberg import levenberg_marquardt
 from wsr_gtsam.core.window.model import B, X, mount_lateral_of, mount_rotation_of
 from wsr_gtsam.core.window.problem import AnchoredDots
 from wsr_gtsam.types import FloatArray, IntArray
@@ -181,18 +182,18 @@ class FixedLagStages:
         active = gtsam.Values()
         for q in graph.keyVector():
             _copy_value(active, values, int(q))
-        opt = gtsam.LevenbergMarquardtOptimizer(graph, active, params)
-        values.update(opt.optimize())
+        solved, its = levenberg_marquardt(graph, active, params)
+        values.update(solved)
         for k in range(self.k0, n):
             p = values.atPose2(X(k))
             self.poses[k] = (p.x(), p.y(), p.theta())
         c = self.counts
         c.stages += 1
         c.rebuilt_blocks += len(moved)
-        c.iterations += int(opt.iterations())
+        c.iterations += its
         c.max_active = max(c.max_active, n - self.k0)
         self._maybe_slide(graph)
-        return int(opt.iterations())
+        return its
 
     # ------------------------------------------------------------------ factors
 

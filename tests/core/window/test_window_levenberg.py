@@ -1,0 +1,49 @@
+"""GTSAM's Levenberg–Marquardt loop driven from Python (``core.window.levenberg``)."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from tests.core.window.window_synth import problem_of, synth
+from wsr_gtsam.config import default_config
+from wsr_gtsam.core.window import assemble as wa
+from wsr_gtsam.core.window import batch as wb
+from wsr_gtsam.core.window.levenberg import levenberg_marquardt
+from wsr_gtsam.core.window.model import KEY_S, KEY_W, poses_of
+
+
+def test_the_same_steps_as_gtsams_optimizer_on_a_window_graph() -> None:
+    """One lap's whole window graph from a drifted start: GTSAM's answer and iterations."""
+    lap = synth(laps=1, seed=2)
+    problem = problem_of(lap)
+    cfg = default_config()
+    run, values, poses = wb.prepare_batch(problem, cfg, "rectangle", lap.corners + 0.01)
+    n = len(poses)
+    wa.extend_bias_segments(values, run.gyro, n)
+    wa.extend_keyframes(values, poses, run.edges, run.gyro, n, n)
+    edge_of, weights, sigma = wb._associate_stage(run, values, poses, n, 0.1, problem.dots.key < n)
+    base, odometry = run.stage_factors(n)
+    graph = run.round_graph(base, odometry, edge_of, weights, sigma, n)
+    for params in (wa.lm_params(30, 1e-7), wa.lm_params(3, 1e-12)):
+        ref = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+        want = ref.optimize()
+        got, iterations = levenberg_marquardt(graph, values, params)
+        assert iterations == ref.iterations() >= 2
+        assert graph.error(got) == pytest.approx(graph.error(want), rel=1e-12)
+        np.testing.assert_allclose(poses_of(got, n), poses_of(want, n), atol=1e-10)
+        np.testing.assert_allclose(got.atVector(KEY_S), want.atVector(KEY_S), atol=1e-10)
+        assert got.atPose2(KEY_W).equals(want.atPose2(KEY_W), 1e-10)
+    assert graph.error(got) < 0.5 * graph.error(values)
+
+
+def test_a_start_at_the_minimum_takes_no_step() -> None:
+    """A prior at its own value: zero error, zero iterations, the start returned."""
+    graph = gtsam.NonlinearFactorGraph()
+    key = gtsam.symbol("x", 0)
+    graph.add(gtsam.PriorFactorPose2(key, gtsam.Pose2(1, 2, 0.3), gtsam.noiseModel.Unit.Create(3)))
+    v = gtsam.Values()
+    v.insert(key, gtsam.Pose2(1, 2, 0.3))
+    got, iterations = levenberg_marquardt(graph, v, wa.lm_params(10, 1e-7))
+    assert iterations == 0 and got.atPose2(key).equals(gtsam.Pose2(1, 2, 0.3), 0.0)

@@ -1,0 +1,104 @@
+"""GTSAM's Levenberg–Marquardt loop driven from Python, for graphs of Python factors.
+
+Inside ``gtsam.LevenbergMarquardtOptimizer`` every call of a Python
+``CustomFactor`` receives the optimizer's own ``Values``, which the Python
+binding copies whole for each call: over a whole drive's window graph that is
+a copy of every keyframe per block factor, quadratic in the drive. Here the
+same iteration — linearise, damp with ``λ·I`` on every variable, solve,
+accept the step when the nonlinear cost falls by at least
+``minModelFidelity`` of the linear model's fall, else raise ``λ`` — runs in
+Python on Python-owned ``Values``, which the binding passes without a copy.
+The settings (initial ``λ``, its factor and bounds, the error tolerances,
+the iteration limit) are those of the ``gtsam.LevenbergMarquardtParams``
+given, with a fixed ``λ`` factor and no diagonal damping (GTSAM's defaults).
+"""
+
+from __future__ import annotations
+
+import math
+
+import gtsam
+import numpy as np
+
+_MIN_MODEL_FIDELITY = 1e-3  # GTSAM's LevenbergMarquardtParams.minModelFidelity
+
+
+def levenberg_marquardt(
+    graph: gtsam.NonlinearFactorGraph,
+    initial: gtsam.Values,
+    params: gtsam.LevenbergMarquardtParams,
+) -> tuple[gtsam.Values, int]:
+    """Minimise ``graph`` from ``initial`` as GTSAM's LM does; the solution and its iterations.
+
+    Raises what GTSAM's linear solve raises when even the largest ``λ``
+    leaves the system indeterminate.
+    """
+    ordering = gtsam.Ordering.ColamdNonlinearFactorGraph(graph)
+    dims = [(int(q), _dim(initial, int(q))) for q in initial.keys()]  # noqa: SIM118
+    values = initial
+    error = graph.error(values)
+    lam, factor = params.getlambdaInitial(), params.getlambdaFactor()
+    lam_lo, lam_hi = params.getlambdaLowerBound(), params.getlambdaUpperBound()
+    rel_tol, abs_tol = params.getRelativeErrorTol(), params.getAbsoluteErrorTol()
+    err_tol = params.getErrorTol()
+    iterations = 0
+    if error <= err_tol:
+        return values, 0
+    while True:
+        before = error
+        linear = graph.linearize(values)
+        zero = gtsam.VectorValues()
+        for q, d in dims:
+            zero.insert(q, np.zeros(d))
+        old_linear = linear.error(zero)
+        while True:  # raise λ until a step makes progress
+            damped = gtsam.GaussianFactorGraph()
+            damped.push_back(linear)
+            s = math.sqrt(lam)
+            for q, d in dims:
+                damped.add(q, s * np.eye(d), np.zeros(d), gtsam.noiseModel.Unit.Create(d))
+            accepted = stop = False
+            try:
+                delta = damped.optimize(ordering)
+                solved = True
+            except RuntimeError:  # an indeterminate system: damp more
+                solved = False
+            if solved:
+                linear_change = old_linear - linear.error(delta)
+                if linear_change >= 0:
+                    new_values = values.retract(delta)
+                    new_error = graph.error(new_values)
+                    if linear_change > np.finfo(float).eps * old_linear:
+                        fidelity = (error - new_error) / linear_change
+                        accepted = fidelity > _MIN_MODEL_FIDELITY
+                    else:
+                        stop = True  # the model cannot improve: no larger λ will
+            if accepted:
+                values, error = new_values, new_error
+                lam = max(lam_lo, lam / factor)
+                iterations += 1
+                break
+            if stop:
+                break
+            lam *= factor
+            if lam >= lam_hi:
+                stop = True
+                break
+        if stop and not accepted:
+            return values, iterations
+        decrease = before - error
+        if (
+            iterations >= params.getMaxIterations()
+            or error <= err_tol
+            or (rel_tol and decrease / before <= rel_tol)
+            or decrease <= abs_tol
+            or not math.isfinite(before)
+        ):
+            return values, iterations
+
+
+def _dim(values: gtsam.Values, key: int) -> int:
+    """Tangent dimension of ``key`` in the window graph (Pose2 or a vector)."""
+    if chr(gtsam.Symbol(key).chr()) in "xw":
+        return 3
+    return int(np.asarray(values.atVector(key)).size)
