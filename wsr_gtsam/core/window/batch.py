@@ -4,8 +4,11 @@ What the pipeline runs after the estimator (``solve_for_estimator``). Over
 growing prefixes of the path (``stage_m``, at most ``stage_max_step_m`` of new
 path per stage) each stage predicts its new keyframes by the calibrated
 odometry and gyro, associates the dots with the window's edges and solves by
-Levenberg–Marquardt; the last stage repeats the association ``rounds`` times
-with a gate shrinking from ``initial_gate_m`` to ``gate_m``. Over a whole log
+Levenberg–Marquardt; the stages before the last as a fixed-lag smoother
+(``stages.py``, ``stage_window_keyframes``; 0: each prefix re-solved from
+scratch). The last stage solves the whole graph from that estimate, repeating
+the association ``rounds`` times with a gate shrinking from
+``initial_gate_m`` to ``gate_m``. Over a whole log
 the EKF drifts beyond any association gate, hence the stages. The initial
 window is ``shape.fit_window`` on the near-side dots of the first lap, placed
 by gyro dead reckoning. σ come from the joint marginals plus a systematic
@@ -49,6 +52,7 @@ from wsr_gtsam.core.window.assemble import (
     signed_to_edges,
     window_prior,
 )
+from wsr_gtsam.core.window.levenberg import levenberg_marquardt
 from wsr_gtsam.core.window.loops import measure_loops
 from wsr_gtsam.core.window.model import (
     KEY_C,
@@ -77,6 +81,7 @@ from wsr_gtsam.core.window.problem import (
     odometry_edges,
     problem_of_run,
 )
+from wsr_gtsam.core.window.stages import FixedLagStages
 from wsr_gtsam.core.window.systematic import edge_disagreement_sigma, propagate_edge_offsets
 from wsr_gtsam.errors import EstimationError
 from wsr_gtsam.types import BoolArray, FloatArray, IntArray
@@ -176,6 +181,17 @@ def solve_window_graph(
     weights = np.zeros(len(problem.dots))
     n_done = 0
     stages = _stage_ends(run.edges, wc.stage_m, N, wc.stage_max_step_m)
+    lag: FixedLagStages | None = None
+    t_stages = 0.0
+    if wc.stage_window_keyframes > 0 and len(stages) > 1:
+        # the stages before the last as a fixed-lag smoother (stages.py): linear in the drive
+        lag = FixedLagStages(run, values, poses_all, wc.stage_window_keyframes)
+        for n in stages[:-1]:
+            iterations += lag.advance(n, coarse, wc.initial_gate_m)
+        t_stages = time.perf_counter() - t_start
+        stats.rounds += lag.counts.stages
+        n_done = lag.n
+        stages = stages[-1:]
     for si, n in enumerate(stages):
         extend_bias_segments(values, run.gyro, n)
         extend_keyframes(values, poses_all, run.edges, run.gyro, n_done if n_done > 0 else n, n)
@@ -187,7 +203,15 @@ def solve_window_graph(
         poses_all[:n] = poses_of(values, n)
         n_done = n
     t_solve = time.perf_counter() - t_start
-    return _result(run, values, graph, edge_of, weights, stats, iterations, t_start, t_solve)
+    result = _result(run, values, graph, edge_of, weights, stats, iterations, t_start, t_solve)
+    if lag is not None:
+        c = lag.counts
+        result.stats.update(
+            stages_s=t_stages, stage_solves=c.stages, stage_iterations=c.iterations,
+            stage_rebuilt_blocks=c.rebuilt_blocks,
+            stage_max_active=c.max_active, stage_marginalised=c.marginalised,
+        )  # fmt: skip
+    return result
 
 
 def prepare_batch(
@@ -251,9 +275,10 @@ def _solve_stage(
         gate = wc.initial_gate_m * (g_lo / max(wc.initial_gate_m, 1e-9)) ** frac
         edge_of, weights, sigma = _associate_stage(run, values, poses_all, n, gate, in_stage)
         graph = run.round_graph(base, odo_terms, edge_of, weights, sigma, n)
-        opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-        values = opt.optimize()
-        iterations += opt.iterations()
+        # GTSAM's LM, driven from Python: its Python factors then see these values
+        # without a copy of the whole drive per call (levenberg.py)
+        values, its = levenberg_marquardt(graph, values, params)
+        iterations += its
         changed = int(np.sum(prev_edge != edge_of)) if prev_edge is not None else len(dots)
         prev_edge = edge_of
         stats.rounds += 1
