@@ -255,6 +255,13 @@ class WindowGraphConfig:
     # far-face dots, an error common to one group that the independent dot noise cannot
     # show (core/window/systematic.py). Reported σ only: the estimate is unchanged.
     edge_disagreement: bool = True
+    # When no fit of the dots alone gives the initial window (the near frame hidden from
+    # a low laser, room walls and boxes in the band), the rectangle around the robot's
+    # path (core/shape/around_path.py): each edge the innermost line of dots within
+    # initial_max_follow_m beyond the path, the four within initial_follow_spread_m of
+    # each other (the robot follows the frame at one distance; a box is ≥ 0.1 m farther).
+    initial_max_follow_m: float = 0.5
+    initial_follow_spread_m: float = 0.1
 
 
 @dataclass(frozen=True)

@@ -41,6 +41,7 @@ Uncertainty (``uncertainty_method`` says which was used):
   under-represented.
 """
 
+from wsr_gtsam.core.shape.around_path import fit_rectangle_around_path
 from wsr_gtsam.core.shape.common import WindowShape
 from wsr_gtsam.core.shape.common import _numeric_jacobian as _numeric_jacobian
 from wsr_gtsam.core.shape.fit import fit_window, fit_window_mc, refine_window
@@ -49,4 +50,10 @@ from wsr_gtsam.core.shape.rectangle import _RectModel as _RectModel
 
 # The three private names stay importable from here, as before the split: the
 # rectangle's analytic Jacobian is tested against finite differences through them.
-__all__ = ["WindowShape", "fit_window", "fit_window_mc", "refine_window"]
+__all__ = [
+    "WindowShape",
+    "fit_rectangle_around_path",
+    "fit_window",
+    "fit_window_mc",
+    "refine_window",
+]

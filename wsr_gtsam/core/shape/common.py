@@ -202,14 +202,18 @@ def _check_coverage(
     edge_of: npt.NDArray[np.int64],
     config: ShapeConfig,
     kind: str,
+    bin_m: float = 0.01,
 ) -> None:
+    """Each edge has inlier dots along ``min_edge_coverage`` of its length (bins of ``bin_m``)."""
     m = len(corners)
+    pieces = "" if bin_m == 0.01 else f" in {100 * bin_m:g} cm pieces"
     for i in range(m):
-        cov = _edge_coverage(xy[inlier & (edge_of == i)], corners[i], corners[(i + 1) % m])
+        a, b = corners[i], corners[(i + 1) % m]
+        cov = _edge_coverage(xy[inlier & (edge_of == i)], a, b, bin_m)
         if cov < config.min_edge_coverage:
             raise EstimationError(
                 f"no closed outline: {kind} edge {i} (corner {i} → {(i + 1) % m}) has frame "
-                f"dots along {cov:.0%} of its length (need {config.min_edge_coverage:.0%})"
+                f"dots along {cov:.0%} of its length{pieces} (need {config.min_edge_coverage:.0%})"
             )
 
 

@@ -220,7 +220,11 @@ def _canonical_rect(p: FloatArray) -> FloatArray:
     return np.array([cx, cy, phi, a, b])
 
 
-def _rect_shape(xy: FloatArray, p: FloatArray, config: ShapeConfig) -> tuple[WindowShape, float]:
+def _rect_shape(
+    xy: FloatArray, p: FloatArray, config: ShapeConfig, coverage_bin_m: float = 0.01
+) -> tuple[WindowShape, float]:
+    """The rectangle's robust fit from ``p``, checked (inliers, coverage in ``coverage_bin_m``
+    bins, corner support), and its clipped RMS."""
     p, r, edge, jac = _rect_refine(xy, p, config)
     pc = _canonical_rect(p)
     if not np.allclose(pc, p):  # re-express residuals/edges in the canonical corner order
@@ -236,7 +240,7 @@ def _rect_shape(xy: FloatArray, p: FloatArray, config: ShapeConfig) -> tuple[Win
             f"is below {config.min_edge_m} m"
         )
     _check_inliers(inlier, config, "rectangle")
-    _check_coverage(xy, corners, inlier, edge, config, "rectangle")
+    _check_coverage(xy, corners, inlier, edge, config, "rectangle", coverage_bin_m)
     _check_corner_support(xy[inlier], corners, "rectangle")
     cov = _param_cov(jac[inlier], r[inlier], 5)
     G = _numeric_jacobian(_rect_outputs, p)

@@ -29,7 +29,7 @@ from wsr_gtsam.core.estimator import Estimator
 from wsr_gtsam.core.frames import FrameTracker
 from wsr_gtsam.core.geometry import compose_points, wrap_angle
 from wsr_gtsam.core.metrics import counter_clockwise
-from wsr_gtsam.core.shape import WindowShape, fit_window
+from wsr_gtsam.core.shape import WindowShape, fit_rectangle_around_path, fit_window
 from wsr_gtsam.core.window.assemble import (
     AssociationStats,
     associate,
@@ -403,7 +403,11 @@ def initial_window(
 
     Over several laps the EKF's heading drift smears the outline beyond what a
     fit accepts; one lap (the first prefix whose odometry turns a full 2π) is
-    consistent enough. Falls back to all dots, and raises what the fit raises.
+    consistent enough. Falls back to all dots; then, when the dots alone give no
+    outline (a low laser's near frame hidden, room walls or boxes in the band),
+    to the rectangle around the robot's path (``shape.fit_rectangle_around_path``:
+    the first lap, then all). Raises what the fits raise, and says how few dots
+    were near-side when that is why.
     """
     poses0 = np.asarray(problem.key_poses if poses is None else poses, dtype=float)
     dots = problem.dots
@@ -416,10 +420,11 @@ def initial_window(
     # a little past the first lap so that the start edge is seen at both ends
     n_lap = min(len(poses0), int(lap[0]) + 2) if len(lap) else len(poses0)
     first = dots.key < n_lap
+    every = np.ones(len(dots), dtype=bool)
     attempts: list[tuple[str, npt.NDArray[np.bool_]]] = []
     if near.sum() >= 0.3 * len(dots) and near.sum() >= 50:
         attempts += [("near dots, first lap", near & first), ("near dots", near)]
-    attempts += [("first lap", first), ("all dots", np.ones(len(dots), dtype=bool))]
+    attempts += [("first lap", first), ("all dots", every)]
     xy = dots.world(poses0)
     errors: list[str] = []
     tried: set[bytes] = set()
@@ -431,7 +436,34 @@ def initial_window(
             return _fit_kind(xy[sel], config)
         except EstimationError as exc:
             errors.append(f"{name}: {exc}")
-    raise EstimationError(f"window graph: no initial window ({'; '.join(errors)})")
+    wc = config.window
+    around = [("around the first lap", first, n_lap)]
+    if n_lap < len(poses0):
+        around.append(("around all laps", every, len(poses0)))
+    for name, sel, n_path in around:
+        if sel.sum() < 10:
+            continue
+        try:
+            shape = fit_rectangle_around_path(
+                xy[sel],
+                poses0[:n_path, :2],
+                config.shape,
+                max_gap_m=wc.initial_max_follow_m,
+                max_spread_m=wc.initial_follow_spread_m,
+                gate_m=wc.initial_gate_m,
+            )
+        except EstimationError as exc:
+            errors.append(f"{name}: {exc}")
+            continue
+        log.info("initial window: the rectangle %s (%s)", name, "; ".join(errors))
+        return shape
+    why = ""
+    if near.sum() < 0.05 * len(dots):
+        why = (
+            f": only {int(near.sum())} of {len(dots)} dots within {wc.far_side_m:g} m of the "
+            "laser, the near frame was hardly seen (a laser too low to see past the robot?)"
+        )
+    raise EstimationError(f"window graph: no initial window{why} ({'; '.join(errors)})")
 
 
 def outline_distance(xy: FloatArray, corners: FloatArray) -> FloatArray:
