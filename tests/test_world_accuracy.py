@@ -21,6 +21,11 @@ import pytest
 
 from benchmarks.robustness import CORNER_BOUND_M, SIDE_BOUND_M, evaluate_world
 from wsr_gtsam.config import default_config
+from wsr_gtsam.core.metrics import match_corners, signed_area
+from wsr_gtsam.core.window.batch import prepare_batch
+from wsr_gtsam.core.window.problem import problem_of_run
+from wsr_gtsam.pipeline import run_records
+from wsr_gtsam.sim.simulate import simulate
 from wsr_gtsam.sim.worlds import RANGES, WorldParams, draw_world, far_face_hits
 
 
@@ -116,3 +121,42 @@ def test_dark_gasket_world_within_bounds() -> None:
 )
 def test_blind_standoff_world_within_bounds() -> None:
     _check(BLIND)
+
+
+def _aligned_rms(est: np.ndarray, truth: np.ndarray) -> float:
+    """RMS corner error (m) after the best rotation and shift of ``est`` onto ``truth``."""
+    e = est if signed_area(est) > 0 else est[::-1]
+    t = truth if signed_area(truth) > 0 else truth[::-1]
+    k, _ = match_corners(e, t)
+    a = np.roll(t, -k, axis=0)
+    a, b = a - a.mean(axis=0), e - e.mean(axis=0)
+    u, _, vt = np.linalg.svd(b.T @ a)
+    return float(np.sqrt(np.mean(np.sum((b @ (u @ vt) - a) ** 2, axis=1))))
+
+
+@pytest.mark.slow
+def test_hidden_near_face_world_gets_its_initial_window() -> None:
+    """World 79 as drawn: a 128 mm laser sees the near face past the robot's body at no
+    standoff, room walls and two boxes share the band with the far faces; the dots alone
+    give no outline, the rectangle around the path is the frame within a few mm."""
+    world = draw_world(79)
+    sim = simulate(world.sim_config(), seed=world.seed)
+    config = default_config()
+    est, tracker, _ = run_records(sim.records, config, sim.mount)
+    problem = problem_of_run(est, tracker)
+    assert np.mean(problem.dots.range_m <= config.window.far_side_m) < 0.15
+    run, values, _poses = prepare_batch(problem, config, None, None)
+    corners = np.asarray(run.model.corners(values))
+    truth = np.asarray(sim.truth.corners, dtype=float)
+    sides = np.sort(np.linalg.norm(corners - np.roll(corners, -1, axis=0), axis=1)[:2])
+    true_sides = np.sort(np.linalg.norm(truth - np.roll(truth, -1, axis=0), axis=1)[:2])
+    assert np.all(np.abs(sides - true_sides) < 0.003), 1e3 * (sides - true_sides)
+    assert _aligned_rms(corners, truth) < 0.003
+    # placed by the gyro's dead reckoning: well inside the graph's first association gate
+    assert np.sqrt(np.mean(np.sum((corners - _matched(corners, truth)) ** 2, axis=1))) < 0.03
+
+
+def _matched(est: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    t = truth if signed_area(truth) * signed_area(est) > 0 else truth[::-1]
+    k, _ = match_corners(est, t)
+    return np.roll(t, -k, axis=0)
