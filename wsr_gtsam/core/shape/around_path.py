@@ -28,7 +28,7 @@ from wsr_gtsam.core.shape.rectangle import _rect_shape
 from wsr_gtsam.errors import EstimationError, InputError
 from wsr_gtsam.types import FloatArray
 
-log = logging.getLogger("wsr_gtsam.core.shape")
+log = logging.getLogger(__package__)  # the package's logger, as fit.py
 
 _GRID_M = 0.005  # density grid across a side (as the rectangle's own start, rectangle.py)
 _MIN_HEADING_CONCENTRATION = 0.5  # |Σ l·e^{4iα}| / Σ l of a path along a rectangle's edges
