@@ -8,7 +8,9 @@ window, no ray of its scan lands on the in-band part of the far inner face
 those of the frame's top.
 
 The bounds: sides within 3 mm, corners within 5 mm RMS, and no side's error
-beyond 3 times the σ the window reports.
+beyond 3 times the σ the window reports. A fourth world, as drawn, has a laser
+too low to see the near face past the robot's body: its initial window (the
+rectangle around the path) is held to the truth.
 """
 
 from __future__ import annotations
