@@ -174,6 +174,12 @@ class ScanConfig:
     # The widest frame top (façade profiles: 20–60 mm): a far ray landing on the
     # top lies outward of the face by up to this much, so it is never taken as face.
     top_width_max_m: float = 0.06
+    # Tilt of the scan plane against the frame that nothing in one scan shows (a
+    # bracket's roll or pitch tolerance, the floor's slope; bracket errors ≤ 0.5°):
+    # a far face's heights appear shifted by up to this × its lateral distance, so
+    # the in-band part of a low face seen from far may be that much smaller
+    # (core/scan/rules.py, _blind_bound).
+    blind_tilt_rad: float = 0.0087
 
 
 @dataclass(frozen=True)
@@ -255,6 +261,12 @@ class WindowGraphConfig:
     # far-face dots, an error common to one group that the independent dot noise cannot
     # show (core/window/systematic.py). Reported σ only: the estimate is unchanged.
     edge_disagreement: bool = True
+    # One offset F_j per edge, along its normal, shared by its far dots that may lie
+    # off the inner face (an outward bias bound: a bevelled top edge, a lone ray at a
+    # blind standoff that may be on the top), zero-mean with σ from those bounds
+    # (core/window/assemble.py, far_offset_priors): the near face pins the edge and the
+    # path, the far dots their offset. Off: their bounds enter as shared dot σ.
+    far_face_offset: bool = True
 
 
 @dataclass(frozen=True)

@@ -56,11 +56,12 @@ def test_rectangle_offsets_reach_the_sides_they_set() -> None:
 
 
 def test_a_world_whose_far_faces_disagree_reports_a_sigma_that_covers_its_error() -> None:
-    """World 32 of the family without the profile-bias term: its shorter side ≈ 4.7 mm off,
-    which the graph's marginals alone put at 4.5σ; its near and far faces disagree, and that
-    disagreement covers it."""
+    """World 32 of the family without the profile-bias term and the far-face offsets: its
+    shorter side ≈ 4.7 mm off, which the graph's marginals alone put at 4.5σ; its near and far
+    faces disagree, and that disagreement covers it."""
     cfg = default_config()
-    cfg = dataclasses.replace(cfg, window=dataclasses.replace(cfg.window, profile_bias=False))
+    wc = dataclasses.replace(cfg.window, profile_bias=False, far_face_offset=False)
+    cfg = dataclasses.replace(cfg, window=wc)
     r = evaluate_world(draw_world(32), cfg)
     assert not r["error"]
     err, std = np.abs(np.asarray(r["side_err"])), np.asarray(r["side_std"])

@@ -110,8 +110,10 @@ def test_the_profile_bias_enters_a_dots_sigma_only_when_switched_on() -> None:
         sigma=np.full(n, 0.003),
         bias=np.full(n, 0.008),
     )
-    on = default_config()
-    assert on.window.profile_bias
+    cfg = default_config()
+    assert cfg.window.profile_bias and cfg.window.far_face_offset
+    # without the far-face offsets the bound is a shared term of the dots' σ
+    on = dataclasses.replace(cfg, window=dataclasses.replace(cfg.window, far_face_offset=False))
     edge = np.zeros(n, np.int64)
     off = dataclasses.replace(on, window=dataclasses.replace(on.window, profile_bias=False))
     np.testing.assert_allclose(wa.dot_sigmas(dots, off, edge), 0.003)
@@ -119,3 +121,11 @@ def test_the_profile_bias_enters_a_dots_sigma_only_when_switched_on() -> None:
     np.testing.assert_allclose(
         wa.dot_sigmas(dots.select(np.arange(n) < 5), on), np.hypot(0.003, 0.008)
     )
+    # with them (the default) the far dots' mean offset is the variable F_jc: their σ keeps
+    # only the spread about it (b/√12), and the variable's prior is b/√3
+    np.testing.assert_allclose(wa.dot_sigmas(dots, cfg, edge), np.hypot(0.003, 0.008 / 12**0.5))
+    cls = wa.far_face_classes(dots, cfg)
+    assert np.all(cls == 10)  # 2 m away: the class of 2.0–2.2 m
+    sig = wa.far_offset_sigmas(dots.bias, cls, edge, 4, 1.0)
+    assert sig[0, 10] == pytest.approx(0.008 / 3**0.5)
+    assert sig[0, 9] == 1.0 and sig[1, 10] == 1.0

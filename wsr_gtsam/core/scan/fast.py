@@ -21,10 +21,12 @@ from wsr_gtsam.core.scan.records import (
 from wsr_gtsam.core.scan.rules import (
     _behind_top,
     _below_band_face,
+    _blind_bound,
     _dot_sigma,
     _invalid_counts,
     _is_dense,
     _learned_top,
+    _lone_bias,
     _lone_ray_ok,
     _median_seq,
     _profile_bias,
@@ -215,6 +217,11 @@ def frame_face_points(
             picked[side] = [rows[f] for f in face]
             face_y[side] = y_face
             bias[side] = [_profile_bias(c_z[f], top, config) for f in face]
+            if len(face) == 1:
+                blind = _blind_bound(
+                    xyz[rows[face[0]]], points.origin_m, points.angle_step_rad, top, config
+                )
+                bias[side] = [_lone_bias(bias[side][0], blind)]
             if not math.isfinite(top_learned) and sum(v >= top - margin for v in c_z) >= 2:
                 scan_top = top_learned = top
             continue

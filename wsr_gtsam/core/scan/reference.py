@@ -21,9 +21,11 @@ from wsr_gtsam.core.scan.records import (
 from wsr_gtsam.core.scan.rules import (
     _behind_top,
     _below_band_face,
+    _blind_bound,
     _dot_sigma,
     _is_dense,
     _learned_top,
+    _lone_bias,
     _lone_ray_ok,
     _profile_bias,
     _stamp_name,
@@ -244,6 +246,12 @@ def frame_face_points_reference(
         if len(face):
             picked[side], face_y[side] = rows[face], y_face
             bias[side] = [_profile_bias(float(v), top, config) for v in z[rows[face]]]
+            if len(face) == 1:
+                blind = _blind_bound(
+                    points.xyz[int(rows[face[0]])], points.origin_m, points.angle_step_rad,
+                    top, config,
+                )  # fmt: skip
+                bias[side] = [_lone_bias(bias[side][0], blind)]
             if not math.isfinite(top_learned) and np.sum(z[rows] >= top - margin) >= 2:
                 scan_top = top_learned = top  # a flat run of top above a face: the top
             continue

@@ -58,6 +58,37 @@ def _profile_bias(z: float, top: float, config: ScanConfig) -> float:
     return out
 
 
+def _blind_bound(
+    xyz: FloatArray, origin: FloatArray | None, step_rad: float, top: float, config: ScanConfig
+) -> float:
+    """Outward bound (m) of a far face's lone point that may lie on the frame's top; 0: it cannot.
+
+    Consecutive rays meet a vertical face at ``Δz ≈ r²·δ/D`` apart (range r,
+    lateral D from the laser, angular step δ). The face's part in the band,
+    from ``frame_band_m[0]`` up to the ``top`` learned from the near side, is
+    seen shifted by up to ``blind_tilt_rad``·D (bracket and floor tilt) at that
+    range. Where Δz exceeds what remains of it, no ray need land on the in-band
+    face: the lone point the scan gave may be the ray that cleared the top edge
+    and landed on the top, up to a frame top width (``top_width_max_m``)
+    outward. Then its bound is that width, else 0 (a face must have been hit).
+    """
+    if origin is None or not (math.isfinite(step_rad) and step_rad > 0.0 and math.isfinite(top)):
+        return 0.0
+    d = xyz - origin
+    lat = abs(float(d[1]))
+    if lat <= 0.0:
+        return 0.0
+    r2 = float(d[0]) ** 2 + float(d[1]) ** 2 + float(d[2]) ** 2
+    spacing = r2 * step_rad / lat
+    in_band = top - config.frame_band_m[0] - config.blind_tilt_rad * lat
+    return config.top_width_max_m if spacing > in_band else 0.0
+
+
+def _lone_bias(profile: float, blind: float) -> float:
+    """A lone far point's signed bias bound: the blind-standoff bound where it is the larger."""
+    return blind if blind > abs(profile) else profile
+
+
 def _below_band_face(
     points: ScanPoints, row_top: int, side: int, lateral_top: float, config: ScanConfig
 ) -> int:

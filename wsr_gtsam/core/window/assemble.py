@@ -22,12 +22,14 @@ import numpy.typing as npt
 from wsr_gtsam.config.schema import Config, as_array
 from wsr_gtsam.core.geometry import wrap_angle
 from wsr_gtsam.core.window.factors import (
+    DotTerm,
     block_factor,
     dot_summary_factor,
     odometry_factor,
     summary_rows,
 )
 from wsr_gtsam.core.window.model import (
+    FAR_CLASSES,
     KEY_C,
     KEY_G,
     KEY_M,
@@ -39,6 +41,8 @@ from wsr_gtsam.core.window.model import (
     RectangleModel,
     WindowModel,
     X,
+    far_class,
+    far_key,
 )
 from wsr_gtsam.core.window.problem import (
     AnchoredDots,
@@ -77,7 +81,64 @@ def dot_sigmas(
         wc.dot_sigma_m,
         wc.dot_sigma_per_m,
         residual,
+        far_face_dots(dots, config),
     )
+
+
+def far_face_dots(dots: AnchoredDots, config: Config) -> BoolArray:
+    """Far dots whose outward bias bound is a far-face offset F_jc in the graph.
+
+    With ``window.far_face_offset``: every dot beyond ``window.far_side_m`` from
+    the laser whose extraction bounds it outward (> 0: a bevelled top edge, or
+    a lone ray that may have landed on the top at a blind standoff).
+    """
+    n = len(dots)
+    if not config.window.far_face_offset or dots.bias is None:
+        return np.zeros(n, dtype=bool)
+    far = np.asarray(dots.range_m > config.window.far_side_m, dtype=bool)
+    return np.asarray(far & (np.asarray(dots.bias, dtype=float) > 0.0), dtype=bool)
+
+
+def far_face_classes(dots: AnchoredDots, config: Config) -> IntArray:
+    """Standoff class (``model.far_class``) of each ``far_face_dots`` dot; −1 for the others."""
+    cls = far_class(dots.range_m)
+    return np.asarray(np.where(far_face_dots(dots, config), cls, -1), dtype=np.int64)
+
+
+def far_offset_sigmas(
+    bias_m: FloatArray | None, cls: IntArray, edge_of: IntArray, n_edges: int, empty_m: float
+) -> FloatArray:
+    """Prior σ (m) of each far-face offset F_jc, (n_edges, FAR_CLASSES), from its dots' bounds.
+
+    A dot bounded by b lies anywhere from the face to b outward; as a zero-mean
+    prior that is RMS b/√3, over the class's dots √(mean b²/3). A class with
+    none gets ``empty_m`` (its F_jc then has no data and pins nothing).
+    """
+    out = np.full((n_edges, FAR_CLASSES), float(empty_m))
+    if bias_m is None:
+        return out
+    b = np.asarray(bias_m, dtype=float)
+    on = (cls >= 0) & (edge_of >= 0)
+    for j, c in set(zip(edge_of[on].tolist(), cls[on].tolist(), strict=True)):
+        sel = on & (edge_of == j) & (cls == c)
+        out[j, c] = float(np.sqrt(np.mean(b[sel] ** 2) / 3.0))
+    return out
+
+
+def far_offset_priors(
+    model: WindowModel, config: Config, dots: AnchoredDots, edge_of: IntArray
+) -> gtsam.NonlinearFactorGraph:
+    """Zero-mean priors on the far-face offsets F_jc, σ from the scan geometry."""
+    g = gtsam.NonlinearFactorGraph()
+    empty = config.scan.top_width_max_m / math.sqrt(3.0)
+    sig = far_offset_sigmas(
+        dots.bias, far_face_classes(dots, config), edge_of, model.n_edges, empty
+    )
+    for j in range(model.n_edges):
+        for c in range(FAR_CLASSES):
+            noise = gtsam.noiseModel.Isotropic.Sigma(1, float(sig[j, c]))
+            g.add(gtsam.PriorFactorVector(far_key(j, c), np.zeros(1), noise))
+    return g
 
 
 def graph_dot_sigma(
@@ -88,6 +149,7 @@ def graph_dot_sigma(
     floor_m: float,
     per_m: float,
     residual_m: FloatArray | None = None,
+    shared: BoolArray | None = None,
 ) -> FloatArray:
     """σ (m) of each dot's residual to its edge in the window graph.
 
@@ -106,6 +168,11 @@ def graph_dot_sigma(
     from the same edge's unbiased (dense-face) dots, m ± s, measures it, and
     ``b`` shrinks to ``hypot(m, 2 s)`` where that is smaller. Without
     ``edge_of`` (no association yet) the bias enters once per dot.
+
+    ``shared`` dots' bias is a graph variable (the edge's far-face offset
+    ``F_j``, ``far_face_dots``): their mean offset is not noise, only their
+    spread about it, b/√12 of a bound b (uniform from the face to b); they are
+    neither in a group nor in the unbiased reference.
     """
     base = np.asarray(np.hypot(floor_m, per_m * np.asarray(range_m, dtype=float)), dtype=float)
     if sigma_m is not None:
@@ -115,15 +182,21 @@ def graph_dot_sigma(
         return base
     b = np.abs(np.asarray(bias_m, dtype=float))
     sign = np.sign(np.asarray(bias_m, dtype=float))
+    own: FloatArray | None = None
+    if shared is not None and np.any(shared):
+        sh = np.asarray(shared, dtype=bool)
+        own = np.where(sh, np.sqrt(base**2 + b**2 / 12.0), np.nan)
+        b = np.where(sh, 0.0, b)
+        sign = np.where(sh, np.nan, sign)
     if not np.any(b > 0.0):
-        return base
+        return base if own is None else np.where(np.isfinite(own), own, base)
     n = np.ones(len(b))
     if edge_of is not None:
         e = np.asarray(edge_of, dtype=np.int64)
         r = None if residual_m is None else np.asarray(residual_m, dtype=float)
         b = b.copy()
         for j in np.unique(e[(e >= 0) & (b > 0.0)]):
-            ref = np.flatnonzero((e == j) & (b == 0.0))
+            ref = np.flatnonzero((e == j) & (b == 0.0) & np.isfinite(sign))
             for sg in (-1.0, 1.0):
                 grp = np.flatnonzero((e == j) & (sign == sg))
                 if len(grp) == 0:
@@ -139,7 +212,10 @@ def graph_dot_sigma(
                 )
                 pinned = math.hypot(m, 2.0 * s)
                 b[grp] = np.minimum(b[grp], pinned)
-    return np.asarray(np.sqrt(base**2 + n * b**2), dtype=float)
+    out = np.sqrt(base**2 + n * b**2)
+    if own is not None:
+        out = np.where(np.isfinite(own), own, out)
+    return np.asarray(out, dtype=float)
 
 
 def irls_weights(
@@ -268,6 +344,7 @@ def build_graph(
     graph.push_back(window_prior_graph)
     if config.window.calibrate_mount_rotation:
         graph.add(mount_rotation_prior(config))
+    graph.push_back(far_offset_priors(model, config, dots, edge_of))
     for f in summary:
         graph.add(f)
     add_window_factors(
@@ -467,25 +544,29 @@ def dot_summaries(
     mount: bool,
     rotation: bool,
     use: BoolArray,
-) -> list[tuple[int, int, FloatArray]]:
-    """(keyframe, edge, rows) of every (keyframe, edge) pair among the associated dots ``use``.
+    far: IntArray | None = None,
+) -> list[tuple[int, int, FloatArray, int]]:
+    """(keyframe, edge, rows, far) of each (keyframe, edge, far) group of the dots ``use``.
 
     ``info``: each dot's information (IRLS weight / σ², 1/m²); the rows are its
-    exact quadratic summary (``summary_rows``), with the mount columns.
+    exact quadratic summary (``summary_rows``), with the mount columns. Dots of a
+    far class ``far`` ≥ 0 (``far_face_classes``) are summarised apart: they lie
+    on ``d_j + F_jc``.
     """
     ok = np.flatnonzero((edge_of >= 0) & (info > 0) & use)
+    ff = np.full(len(dots), -1, np.int64) if far is None else np.asarray(far, dtype=np.int64)
     extra = dots.mount_columns(mount, rotation) if (mount or rotation) else None
-    order = np.lexsort((edge_of[ok], dots.key[ok]))
+    order = np.lexsort((ff[ok], edge_of[ok], dots.key[ok]))
     idx = ok[order]
-    kk, ee = dots.key[idx], edge_of[idx]
-    bounds = np.flatnonzero((np.diff(kk) != 0) | (np.diff(ee) != 0)) + 1
-    out: list[tuple[int, int, FloatArray]] = []
+    kk, ee, fk = dots.key[idx], edge_of[idx], ff[idx]
+    bounds = np.flatnonzero((np.diff(kk) != 0) | (np.diff(ee) != 0) | (np.diff(fk) != 0)) + 1
+    out: list[tuple[int, int, FloatArray, int]] = []
     for grp in np.split(idx, bounds):
         if len(grp) == 0:
             continue
         lat = extra[grp] if extra is not None else None
         rows = summary_rows(dots.offset[grp], info[grp], lat)
-        out.append((int(dots.key[grp[0]]), int(edge_of[grp[0]]), rows))
+        out.append((int(dots.key[grp[0]]), int(edge_of[grp[0]]), rows, int(ff[grp[0]])))
     return out
 
 
@@ -497,11 +578,12 @@ def add_dot_factors(
     info: FloatArray,
     mount: bool = False,
     rotation: bool = False,
+    far: IntArray | None = None,
 ) -> None:
-    """One dot-summary factor per (keyframe, edge) pair (the odometry in its own factors)."""
+    """One dot-summary factor per (keyframe, edge, far) group (the odometry elsewhere)."""
     use = np.ones(len(dots), dtype=bool)
-    for k, j, rows in dot_summaries(dots, edge_of, info, mount, rotation, use):
-        graph.add(dot_summary_factor(model, X(k), j, rows, None, mount, rotation))
+    for k, j, rows, f in dot_summaries(dots, edge_of, info, mount, rotation, use, far):
+        graph.add(dot_summary_factor(model, X(k), j, rows, None, mount, rotation, f))
 
 
 def add_window_factors(
@@ -525,13 +607,14 @@ def add_window_factors(
     wc = config.window
     info = weights / rng_sigma**2
     rotation = wc.calibrate_mount_rotation
+    far = far_face_classes(dots, config)
     if grouped:
         add_keyframe_factors(
             graph, model, dots, edge_of, info, odometry, n, wc.calibrate_mount, rotation,
-            k0=k0, block=wc.factor_block_keyframes,
+            k0=k0, block=wc.factor_block_keyframes, far=far,
         )  # fmt: skip
     else:
-        add_dot_factors(graph, model, dots, edge_of, info, wc.calibrate_mount, rotation)
+        add_dot_factors(graph, model, dots, edge_of, info, wc.calibrate_mount, rotation, far)
 
 
 def add_keyframe_factors(
@@ -546,6 +629,7 @@ def add_keyframe_factors(
     rotation: bool = False,
     k0: int = 0,
     block: int = 1,
+    far: IntArray | None = None,
 ) -> None:
     """``_block_factor``s over keyframes k0 ≤ k < n: their odometry edges and dot summaries.
 
@@ -554,9 +638,9 @@ def add_keyframe_factors(
     so a sliding window that cuts at such a multiple never splits a factor.
     """
     use = (dots.key >= k0) & (dots.key < n)
-    terms: dict[int, list[tuple[int, FloatArray]]] = {}
-    for k, j, rows in dot_summaries(dots, edge_of, info, mount, rotation, use):
-        terms.setdefault(k, []).append((j, rows))
+    terms: dict[int, list[DotTerm]] = {}
+    for k, j, rows, f in dot_summaries(dots, edge_of, info, mount, rotation, use, far):
+        terms.setdefault(k, []).append((j, rows, f))
     block = max(int(block), 1)
     a = k0
     while a < n:

@@ -37,6 +37,7 @@ from wsr_gtsam.core.window.assemble import (
     dot_sigmas,
     extend_bias_segments,
     extend_keyframes,
+    far_face_classes,
     fixed_factors,
     grouped_factors,
     gyro_of,
@@ -62,6 +63,7 @@ from wsr_gtsam.core.window.model import (
     RectangleModel,
     WindowModel,
     X,
+    far_offsets_of,
     make_window_model,
     meet,
     mount_lateral_of,
@@ -323,8 +325,10 @@ def _result(
         # group's dots, which the graph's independent dot noise cannot show
         inl = ok & (weights > 0.5)
         sigma = dot_sigmas(dots, run.config, edge_of, r_final)
+        # the far dots on a far-face offset F_jc: that offset is in the marginals
+        r_dis = r_final - far_offsets_of(values, edge_of, far_face_classes(dots, run.config))
         edge_u = edge_disagreement_sigma(
-            dots.range_m, r_final, edge_of, inl, sigma, weights, wc.far_side_m, model.n_edges
+            dots.range_m, r_dis, edge_of, inl, sigma, weights, wc.far_side_m, model.n_edges
         )
         alpha, d = model.lines(values)
         extra_cov, extra_side_var = propagate_edge_offsets(model.corners(values), alpha, d, edge_u)

@@ -44,10 +44,11 @@ from wsr_gtsam.core.window.model import (
     RectangleModel,
     WindowModel,
     X,
+    far_key,
     key_dim,
 )
 from wsr_gtsam.core.window.problem import OdometryEdge, OdometryTerm
-from wsr_gtsam.types import FloatArray, IntArray
+from wsr_gtsam.types import BoolArray, FloatArray, IntArray
 
 Jacobians = list[FloatArray] | None  # what GTSAM passes: None when it wants no Jacobians
 
@@ -71,15 +72,27 @@ def dot_residual(
     v: gtsam.Values,
     want: bool,
     rotation: bool = False,
+    far: int = -1,
 ) -> tuple[FloatArray, list[FloatArray]]:
     """Whitened residual ``rows @ ζ`` of one (keyframe, edge) summary and its Jacobians.
 
-    Jacobians in key order: pose, the window's variables of edge j, then the
-    mount variables (lateral offset, rotation).
+    Jacobians in key order: pose, the window's variables of edge j, the edge's
+    far-face offset F_jc of standoff class ``far`` ≥ 0 (the dots lie at
+    ``n·p = d_j + F_jc``), then
+    the mount variables (lateral offset, rotation).
     """
     z, Jz = model.z_and_jacobian(v, kx, j, want)
+    if far >= 0:
+        z = z.copy()
+        z[0] -= float(v.atVector(far_key(j, far))[0])
     if not (mount or rotation):
-        return rows @ z, [rows @ Jq for Jq in Jz]
+        e = rows @ z
+        if not want:
+            return e, []
+        Hs = [rows @ Jq for Jq in Jz]
+        if far >= 0:
+            Hs.append(-rows[:, :1])
+        return e, Hs
     mkeys = mount_keys(mount, rotation)
     mu = np.concatenate([v.atVector(q) for q in mkeys])
     # a dot is o + Σ μ_q g_q, so its residual z₀ + u·o + Σ μ_q u·g_q = a·ζ with
@@ -90,6 +103,8 @@ def dot_residual(
     if not want:
         return A @ z, []
     Hs = [A @ Jq for Jq in Jz]
+    if far >= 0:
+        Hs.append(-A[:, :1])
     Jm = np.einsum("nqk,k->nq", rm, z[1:])
     c0 = 0
     for q in mkeys:
@@ -106,12 +121,13 @@ def dot_summary_error(
     rows: FloatArray,
     mount: bool,
     rotation: bool,
+    far: int,
     this: gtsam.CustomFactor,
     v: gtsam.Values,
     H: Jacobians,
 ) -> FloatArray:
     """Error of a dot-summary factor: ``dot_residual``, Jacobians written into ``H``."""
-    e, Hs = dot_residual(model, kx, j, rows, mount, v, H is not None, rotation)
+    e, Hs = dot_residual(model, kx, j, rows, mount, v, H is not None, rotation, far)
     if H is not None:
         _fill(H, Hs)
     return e
@@ -125,18 +141,22 @@ def dot_summary_factor(
     noise: gtsam.noiseModel.Base | None = None,
     mount: bool = False,
     rotation: bool = False,
+    far: int = -1,
 ) -> gtsam.CustomFactor:
     """One factor for all dots of (keyframe, edge): residual ``rows @ ζ`` (whitened).
 
     ``ζ = z = (n·t − d, u)``; with the lateral scan-plane offset ``m`` (``mount``)
     a dot is ``o + m·e`` and ``ζ = (z, m·u)`` against rows ``(1, o, e)``; with the
     mount rotation ω (``rotation``) likewise ``o + Σ ω_q g_q``, ``ζ = (z, ω_q u, …)``.
+    ``far`` ≥ 0: dots of the edge's far face of that standoff class, on ``F_jc``:
+    ``z₀ = n·t − d − F_jc``.
     """
-    keys = [kx, *model.dot_keys(j), *mount_keys(mount, rotation)]
+    fk = [far_key(j, far)] if far >= 0 else []
+    keys = [kx, *model.dot_keys(j), *fk, *mount_keys(mount, rotation)]
     if noise is None:
         noise = gtsam.noiseModel.Unit.Create(rows.shape[0])
     return gtsam.CustomFactor(
-        noise, keys, partial(dot_summary_error, model, kx, j, rows, mount, rotation)
+        noise, keys, partial(dot_summary_error, model, kx, j, rows, mount, rotation, far)
     )
 
 
@@ -233,8 +253,10 @@ def odometry_factor(
     return gtsam.CustomFactor(model, keys, partial(odometry_error, edge, a, gyro))
 
 
-BlockItem = tuple[int, OdometryTerm | None, Sequence[tuple[int, FloatArray]]]
-"""One keyframe of a block: its index k, its odometry term (k → k+1) or None, its (edge, rows)."""
+DotTerm = tuple[int, FloatArray] | tuple[int, FloatArray, int]
+"""One dot summary of a keyframe: (edge j, rows[, far class c ≥ 0: on the offset F_jc])."""
+BlockItem = tuple[int, OdometryTerm | None, Sequence[DotTerm]]
+"""One keyframe of a block: its index k, its odometry term (k → k+1) or None, its dot terms."""
 
 
 @dataclass(frozen=True)
@@ -290,6 +312,9 @@ class BlockLayout:
     s_cols: IntArray  # rectangle: S column of each row
     r_l_cols: IntArray  # polygon: (n_d, 2) line columns of each row
     m_col: int
+    r_far: BoolArray  # (n_d,) the row is a far-face summary's: on F_j of its edge
+    f_cols: IntArray  # (n_d,) column of that F_jc (0 where not far)
+    r_fkey: IntArray  # (n_d,) its key (0 where not far)
 
 
 def block_layout(
@@ -297,7 +322,8 @@ def block_layout(
 ) -> BlockLayout:
     """The keys and index arrays of a block factor over ``items`` (see ``block_factor``)."""
     odo = [(k, o) for k, o, _ in items if o is not None]
-    terms = [(k, j, rows) for k, _, dt in items for j, rows in dt]
+    terms = [(k, t[0], t[1]) for k, _, dt in items for t in dt]
+    term_far = [int(t[2]) if len(t) > 2 else -1 for _, _, dt in items for t in dt]  # type: ignore[misc]
     n_e = len(odo)
     has_gyro = n_e > 0 and odo[0][1][2] is not None
     pose_ids = sorted({k for k, _, _ in items} | {k + 1 for k, _ in odo})
@@ -311,8 +337,11 @@ def block_layout(
         keys += [B(s) for s in segs] + [KEY_G]
     edges_used = sorted({j for _, j, _ in terms})
     win_keys = list(dict.fromkeys(q for j in edges_used for q in model.dot_keys(j)))
+    far_keys = sorted(
+        {far_key(j, c) for (_, j, _), c in zip(terms, term_far, strict=True) if c >= 0}
+    )
     mkeys = mount_keys(mount, rotation) if terms else []
-    keys += win_keys + mkeys
+    keys += win_keys + far_keys + mkeys
     dims = [key_dim(q) for q in keys]
     col0 = np.concatenate([[0], np.cumsum(dims)]).astype(np.int64)
     col = {q: int(col0[i]) for i, q in enumerate(keys)}
@@ -357,6 +386,13 @@ def block_layout(
         for j in edges_used:
             l_col_of[j] = col[L(j)]
         r_l_cols = l_col_of[r_edge][:, None] + np.arange(2)
+    r_cls = np.asarray(term_far, dtype=np.int64)[row_term] if terms else np.zeros(0, np.int64)
+    r_far = r_cls >= 0
+    r_fkey = np.array(
+        [far_key(int(j), int(c)) if c >= 0 else 0 for j, c in zip(r_edge, r_cls, strict=True)],
+        dtype=np.int64,
+    )
+    f_cols = np.array([col[int(q)] if q else 0 for q in r_fkey], dtype=np.int64)
     return BlockLayout(
         keys=keys, col0=col0, col=col, n_rows=n_e * n_o + n_d, n_cols=int(col0[-1]),
         pose_ids=pose_ids, n_e=n_e, n_o=n_o, has_gyro=has_gyro, ia=ia, ib=ib,
@@ -370,7 +406,7 @@ def block_layout(
         d_rows=n_e * n_o + np.arange(n_d, dtype=np.int64),
         r_pose_cols=pose_col[t_pose[row_term]][:, None] + cols3, r_edge=r_edge, n_mu=n_mu,
         rm=rows_all[:, 3:].reshape(n_d, n_mu, 2), nw=nw, s_cols=s_cols, r_l_cols=r_l_cols,
-        m_col=col[mkeys[0]] if mkeys else 0,
+        m_col=col[mkeys[0]] if mkeys else 0, r_far=r_far, f_cols=f_cols, r_fkey=r_fkey,
     )  # fmt: skip
 
 
@@ -448,6 +484,10 @@ def _block_dots(
     a = alpha[r_edge]
     cn, sn_ = np.cos(a), np.sin(a)
     z0 = cn * tp[:, 0] + sn_ * tp[:, 1] - dl[r_edge]
+    far = b.r_far
+    if far.any():  # far-face rows: n·p = d_j + F_j
+        f_of = {int(q): float(v.atVector(int(q))[0]) for q in np.unique(b.r_fkey[far])}
+        z0[far] -= np.array([f_of[int(q)] for q in b.r_fkey[far]])
     cA, sA = np.cos(a - tp[:, 2]), np.sin(a - tp[:, 2])
     A = b.rows_all[:, :3].copy()
     if b.n_mu:
@@ -470,6 +510,8 @@ def _block_dots(
     else:
         jl0 = a0 * (-sn_ * tp[:, 0] + cn * tp[:, 1]) - tail
         J[d_rows[:, None], b.r_l_cols] = np.stack([jl0, -a0], axis=1)
+    if far.any():
+        J[d_rows[far], b.f_cols[far]] = -a0[far]
     if b.n_mu:
         zu = np.stack([cA, sA], axis=1)
         J[d_rows, b.m_col : b.m_col + b.n_mu] = np.einsum("rqk,rk->rq", b.rm, zu)

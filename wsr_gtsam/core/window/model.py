@@ -15,11 +15,14 @@ import numpy as np
 
 from wsr_gtsam.core.geometry import rot, wrap_angle
 from wsr_gtsam.errors import EstimationError
-from wsr_gtsam.types import FloatArray
+from wsr_gtsam.types import FloatArray, IntArray
 
 X = gtsam.symbol_shorthand.X
 L = gtsam.symbol_shorthand.L
 B = gtsam.symbol_shorthand.B
+# per edge: the far-face offset F_j (m, along the edge's outward normal) shared by its
+# far dots that may lie off the face (docs/design.md, The window graph)
+F = gtsam.symbol_shorthand.F
 KEY_W = gtsam.symbol("w", 0)
 KEY_S = gtsam.symbol("s", 0)
 KEY_C = gtsam.symbol("c", 0)
@@ -38,7 +41,8 @@ RECT_CORNER_SIGN = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]
 def key_dim(key: int) -> int:
     """Tangent dimension of a window-graph variable."""
     ch = chr(gtsam.Symbol(key).chr())
-    return {"x": 3, "w": 3, "c": 3, "s": 2, "l": 2, "b": 1, "g": 1, "m": 1, "r": 3}[ch]
+    dims = {"x": 3, "w": 3, "c": 3, "s": 2, "l": 2, "b": 1, "g": 1, "m": 1, "r": 3, "f": 1}
+    return dims[ch]
 
 
 class WindowModel:
@@ -70,6 +74,42 @@ class WindowModel:
 
     def corner_covariances(self, values: gtsam.Values, marginals: gtsam.Marginals) -> FloatArray:
         raise NotImplementedError
+
+
+FAR_CLASS_M = 0.2  # width of a far-face standoff class (m of range from the laser)
+FAR_CLASSES = 25  # classes per edge: ranges 0 … 5 m (the last takes anything farther)
+
+
+def far_class(range_m: FloatArray) -> IntArray:
+    """Standoff class of each far dot by its range (m): ``FAR_CLASS_M`` wide bins.
+
+    A blind standoff's bias is set by where the ray grid falls on the face, which
+    moves with the standoff: dots seen from one standoff share it, dots seen from
+    another have their own.
+    """
+    c = np.floor(np.asarray(range_m, dtype=float) / FAR_CLASS_M)
+    return np.asarray(np.clip(c, 0, FAR_CLASSES - 1), dtype=np.int64)
+
+
+def far_key(j: int, c: int) -> int:
+    """Key of edge j's far-face offset for standoff class c."""
+    return int(F(j * FAR_CLASSES + c))
+
+
+def insert_far_offsets(values: gtsam.Values, n_edges: int) -> None:
+    """Start every edge's far-face offsets F_jc at 0 (m): the far face where the near face is."""
+    for j in range(n_edges):
+        for c in range(FAR_CLASSES):
+            values.insert(far_key(j, c), np.zeros(1))
+
+
+def far_offsets_of(values: gtsam.Values, edge_of: IntArray, cls: IntArray) -> FloatArray:
+    """Each dot's far-face offset F_jc (m, + outward) at its edge and class; 0 where none."""
+    out = np.zeros(len(edge_of))
+    for i, (j, c) in enumerate(zip(edge_of, cls, strict=True)):
+        if j >= 0 and c >= 0 and values.exists(far_key(int(j), int(c))):
+            out[i] = float(values.atVector(far_key(int(j), int(c)))[0])
+    return out
 
 
 def meet(a1: float, d1: float, a2: float, d2: float) -> FloatArray:
@@ -121,6 +161,7 @@ class RectangleModel(WindowModel):
         ctr = c.mean(axis=0)
         values.insert(KEY_W, gtsam.Pose2(float(ctr[0]), float(ctr[1]), phi))
         values.insert(KEY_S, np.array([a, b]))
+        insert_far_offsets(values, self.n_edges)
 
     def lines(self, values: gtsam.Values) -> tuple[FloatArray, FloatArray]:
         w = values.atPose2(KEY_W)
@@ -194,6 +235,7 @@ class PolygonModel(WindowModel):
             e = c[(j + 1) % self.n_edges] - c[j]
             n = np.array([e[1], -e[0]]) / np.linalg.norm(e)  # outward for CCW corners
             values.insert(L(j), np.array([np.arctan2(n[1], n[0]), float(n @ c[j])]))
+        insert_far_offsets(values, self.n_edges)
 
     def lines(self, values: gtsam.Values) -> tuple[FloatArray, FloatArray]:
         v = np.array([values.atVector(L(j)) for j in range(self.n_edges)])
