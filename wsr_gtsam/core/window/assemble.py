@@ -182,14 +182,14 @@ def graph_dot_sigma(
         return base
     b = np.abs(np.asarray(bias_m, dtype=float))
     sign = np.sign(np.asarray(bias_m, dtype=float))
-    own: FloatArray | None = None
+    spread: FloatArray | None = None  # σ of the shared dots (NaN for the others)
     if shared is not None and np.any(shared):
         sh = np.asarray(shared, dtype=bool)
-        own = np.where(sh, np.sqrt(base**2 + b**2 / 12.0), np.nan)
+        spread = np.where(sh, np.sqrt(base**2 + b**2 / 12.0), np.nan)
         b = np.where(sh, 0.0, b)
         sign = np.where(sh, np.nan, sign)
     if not np.any(b > 0.0):
-        return base if own is None else np.where(np.isfinite(own), own, base)
+        return base if spread is None else np.where(np.isfinite(spread), spread, base)
     n = np.ones(len(b))
     if edge_of is not None:
         e = np.asarray(edge_of, dtype=np.int64)
@@ -213,8 +213,8 @@ def graph_dot_sigma(
                 pinned = math.hypot(m, 2.0 * s)
                 b[grp] = np.minimum(b[grp], pinned)
     out = np.sqrt(base**2 + n * b**2)
-    if own is not None:
-        out = np.where(np.isfinite(own), own, out)
+    if spread is not None:
+        out = np.where(np.isfinite(spread), spread, out)
     return np.asarray(out, dtype=float)
 
 
