@@ -175,11 +175,13 @@ class ScanConfig:
     # top lies outward of the face by up to this much, so it is never taken as face.
     top_width_max_m: float = 0.06
     # Tilt of the scan plane against the frame that nothing in one scan shows (a
-    # bracket's roll or pitch tolerance, the floor's slope; bracket errors ≤ 0.5°):
-    # a far face's heights appear shifted by up to this × its lateral distance, so
-    # the in-band part of a low face seen from far may be that much smaller
-    # (core/scan/rules.py, _blind_bound).
-    blind_tilt_rad: float = 0.0087
+    # bracket's roll or pitch, the floor's slope): a far face's heights appear
+    # shifted by up to this × its lateral distance, so the in-band part of a low face
+    # seen from far may be that much smaller (core/scan/rules.py, _blind_bound). 0: the
+    # face's heights as the near side shows them; a bracket's 0.5° tolerance (0.0087)
+    # would mark most far faces beyond ~1.5 m as possibly blind and leave the sides to
+    # the odometry's distance scale.
+    blind_tilt_rad: float = 0.0
 
 
 @dataclass(frozen=True)

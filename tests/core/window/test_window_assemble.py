@@ -121,11 +121,16 @@ def test_the_profile_bias_enters_a_dots_sigma_only_when_switched_on() -> None:
     np.testing.assert_allclose(
         wa.dot_sigmas(dots.select(np.arange(n) < 5), on), np.hypot(0.003, 0.008)
     )
-    # with them (the default) the far dots' mean offset is the variable F_jc: their σ keeps
-    # only the spread about it (b/√12), and the variable's prior is b/√3
-    np.testing.assert_allclose(wa.dot_sigmas(dots, cfg, edge), np.hypot(0.003, 0.008 / 12**0.5))
-    cls = wa.far_face_classes(dots, cfg)
+    # with them (the default) a bevel's bound stays that term; a blind standoff's (a frame top
+    # width) is the variable F_jc: the dots' σ keeps only the spread about it (b/√12), and
+    # the variable's prior is b/√3
+    np.testing.assert_allclose(wa.dot_sigmas(dots, cfg, edge), np.sqrt(0.003**2 + n * 0.008**2))
+    w = cfg.scan.top_width_max_m
+    blind = dataclasses.replace(dots, bias=np.full(n, w))
+    np.testing.assert_allclose(wa.dot_sigmas(blind, cfg, edge), np.hypot(0.003, w / 12**0.5))
+    cls = wa.far_face_classes(blind, cfg)
     assert np.all(cls == 10)  # 2 m away: the class of 2.0–2.2 m
-    sig = wa.far_offset_sigmas(dots.bias, cls, edge, 4, 1.0)
-    assert sig[0, 10] == pytest.approx(0.008 / 3**0.5)
+    assert np.all(wa.far_face_classes(dots, cfg) == -1)
+    sig = wa.far_offset_sigmas(blind.bias, cls, edge, 4, 1.0)
+    assert sig[0, 10] == pytest.approx(w / 3**0.5)
     assert sig[0, 9] == 1.0 and sig[1, 10] == 1.0

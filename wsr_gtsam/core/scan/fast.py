@@ -217,11 +217,16 @@ def frame_face_points(
             picked[side] = [rows[f] for f in face]
             face_y[side] = y_face
             bias[side] = [_profile_bias(c_z[f], top, config) for f in face]
-            if len(face) == 1:
-                blind = _blind_bound(
-                    xyz[rows[face[0]]], points.origin_m, points.angle_step_rad, top, config
-                )
-                bias[side] = [_lone_bias(bias[side][0], blind)]
+            if not any(v >= top - margin for v in c_z):  # no ray of this side on the top
+                bias[side] = [
+                    _lone_bias(
+                        b,
+                        _blind_bound(
+                            xyz[rows[f]], points.origin_m, points.angle_step_rad, top, config
+                        ),
+                    )
+                    for f, b in zip(face, bias[side], strict=True)
+                ]
             if not math.isfinite(top_learned) and sum(v >= top - margin for v in c_z) >= 2:
                 scan_top = top_learned = top
             continue

@@ -246,12 +246,14 @@ def frame_face_points_reference(
         if len(face):
             picked[side], face_y[side] = rows[face], y_face
             bias[side] = [_profile_bias(float(v), top, config) for v in z[rows[face]]]
-            if len(face) == 1:
-                blind = _blind_bound(
-                    points.xyz[int(rows[face[0]])], points.origin_m, points.angle_step_rad,
-                    top, config,
-                )  # fmt: skip
-                bias[side] = [_lone_bias(bias[side][0], blind)]
+            if not np.any(z[rows] >= top - margin):  # no ray of this side on the top
+                step = points.angle_step_rad
+                bias[side] = [
+                    _lone_bias(
+                        b, _blind_bound(points.xyz[int(r)], points.origin_m, step, top, config)
+                    )
+                    for r, b in zip(rows[face], bias[side], strict=True)
+                ]
             if not math.isfinite(top_learned) and np.sum(z[rows] >= top - margin) >= 2:
                 scan_top = top_learned = top  # a flat run of top above a face: the top
             continue

@@ -68,9 +68,13 @@ def _blind_bound(
     from ``frame_band_m[0]`` up to the ``top`` learned from the near side, is
     seen shifted by up to ``blind_tilt_rad``·D (bracket and floor tilt) at that
     range. Where Δz exceeds what remains of it, no ray need land on the in-band
-    face: the lone point the scan gave may be the ray that cleared the top edge
-    and landed on the top, up to a frame top width (``top_width_max_m``)
-    outward. Then its bound is that width, else 0 (a face must have been hit).
+    face: a face point of a scan whose side shows no ray on the top may be the
+    ray that cleared the top edge and landed on the top (seen lower by the
+    tilt), up to a frame top width (``top_width_max_m``) outward. Then its
+    bound is that width, else 0 (a ray must have hit the face). The callers
+    apply it only where the side has no point at the top: one ray lit the top
+    there, and only one can (on the top, rays land ``Δz·D/h`` apart, far wider
+    than a frame), so the face point is another.
     """
     if origin is None or not (math.isfinite(step_rad) and step_rad > 0.0 and math.isfinite(top)):
         return 0.0

@@ -89,14 +89,17 @@ def far_face_dots(dots: AnchoredDots, config: Config) -> BoolArray:
     """Far dots whose outward bias bound is a far-face offset F_jc in the graph.
 
     With ``window.far_face_offset``: every dot beyond ``window.far_side_m`` from
-    the laser whose extraction bounds it outward (> 0: a bevelled top edge, or
-    a lone ray that may have landed on the top at a blind standoff).
+    the laser whose extraction bounds it outward by more than a bevelled top
+    edge can (``scan.top_edge_m``): a lone ray that may have landed on the top
+    at a blind standoff. A bevel's few millimetres stay a shared σ term that
+    the data pin (``graph_dot_sigma``).
     """
     n = len(dots)
     if not config.window.far_face_offset or dots.bias is None:
         return np.zeros(n, dtype=bool)
     far = np.asarray(dots.range_m > config.window.far_side_m, dtype=bool)
-    return np.asarray(far & (np.asarray(dots.bias, dtype=float) > 0.0), dtype=bool)
+    blind = np.asarray(dots.bias, dtype=float) > config.scan.top_edge_m
+    return np.asarray(far & blind, dtype=bool)
 
 
 def far_face_classes(dots: AnchoredDots, config: Config) -> IntArray:
