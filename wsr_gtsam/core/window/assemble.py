@@ -86,25 +86,26 @@ def dot_sigmas(
 
 
 def far_face_dots(dots: AnchoredDots, config: Config) -> BoolArray:
-    """Far dots whose outward bias bound is a far-face offset F_jc in the graph.
+    """Far dots whose bias bound is a far-face offset F_jc in the graph.
 
     With ``window.far_face_offset``: every dot beyond ``window.far_side_m`` from
     the laser whose extraction bounds it outward by more than a bevelled top
-    edge can (``scan.top_edge_m``): a lone ray that may have landed on the top
-    at a blind standoff. A bevel's few millimetres stay a shared σ term that
-    the data pin (``graph_dot_sigma``).
+    edge can (``scan.top_edge_m``: a lone ray that may have landed on the top at
+    a blind standoff), or inward (a bead, the glass corner). A bevel's few
+    millimetres stay a shared σ term that the data pin (``graph_dot_sigma``).
     """
     n = len(dots)
     if not config.window.far_face_offset or dots.bias is None:
         return np.zeros(n, dtype=bool)
     far = np.asarray(dots.range_m > config.window.far_side_m, dtype=bool)
-    blind = np.asarray(dots.bias, dtype=float) > config.scan.top_edge_m
-    return np.asarray(far & blind, dtype=bool)
+    b = np.asarray(dots.bias, dtype=float)
+    return np.asarray(far & ((b > config.scan.top_edge_m) | (b < 0.0)), dtype=bool)
 
 
 def far_face_classes(dots: AnchoredDots, config: Config) -> IntArray:
     """Standoff class (``model.far_class``) of each ``far_face_dots`` dot; −1 for the others."""
-    cls = far_class(dots.range_m)
+    inward = None if dots.bias is None else np.asarray(dots.bias, dtype=float) < 0.0
+    cls = far_class(dots.range_m, inward)
     return np.asarray(np.where(far_face_dots(dots, config), cls, -1), dtype=np.int64)
 
 
@@ -113,7 +114,7 @@ def far_offset_sigmas(
 ) -> FloatArray:
     """Prior σ (m) of each far-face offset F_jc, (n_edges, FAR_CLASSES), from its dots' bounds.
 
-    A dot bounded by b lies anywhere from the face to b outward; as a zero-mean
+    A dot bounded by b lies anywhere from the face to b off it; as a zero-mean
     prior that is RMS b/√3, over the class's dots √(mean b²/3). A class with
     none gets ``empty_m`` (its F_jc then has no data and pins nothing).
     """

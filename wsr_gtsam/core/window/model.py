@@ -15,7 +15,7 @@ import numpy as np
 
 from wsr_gtsam.core.geometry import rot, wrap_angle
 from wsr_gtsam.errors import EstimationError
-from wsr_gtsam.types import FloatArray, IntArray
+from wsr_gtsam.types import BoolArray, FloatArray, IntArray
 
 X = gtsam.symbol_shorthand.X
 L = gtsam.symbol_shorthand.L
@@ -77,18 +77,23 @@ class WindowModel:
 
 
 FAR_CLASS_M = 0.2  # width of a far-face standoff class (m of range from the laser)
-FAR_CLASSES = 25  # classes per edge: ranges 0 … 5 m (the last takes anything farther)
+FAR_RANGE_CLASSES = 25  # range classes: 0 … 5 m (the last takes anything farther)
+FAR_CLASSES = 2 * FAR_RANGE_CLASSES  # per edge: outward bounds, then inward ones
 
 
-def far_class(range_m: FloatArray) -> IntArray:
+def far_class(range_m: FloatArray, inward: BoolArray | None = None) -> IntArray:
     """Standoff class of each far dot by its range (m): ``FAR_CLASS_M`` wide bins.
 
     A blind standoff's bias is set by where the ray grid falls on the face, which
     moves with the standoff: dots seen from one standoff share it, dots seen from
-    another have their own.
+    another have their own. Dots bounded ``inward`` (a bead, the glass corner)
+    have classes of their own (``FAR_RANGE_CLASSES`` on).
     """
     c = np.floor(np.asarray(range_m, dtype=float) / FAR_CLASS_M)
-    return np.asarray(np.clip(c, 0, FAR_CLASSES - 1), dtype=np.int64)
+    c = np.clip(c, 0, FAR_RANGE_CLASSES - 1).astype(np.int64)
+    if inward is not None:
+        c = c + FAR_RANGE_CLASSES * np.asarray(inward, dtype=np.int64)
+    return np.asarray(c, dtype=np.int64)
 
 
 def far_key(j: int, c: int) -> int:
