@@ -81,7 +81,7 @@ def dot_sigmas(
         wc.dot_sigma_m,
         wc.dot_sigma_per_m,
         residual,
-        far_face_dots(dots, config),
+        None if edge_of is None else far_face_classes(dots, config, edge_of) >= 0,
     )
 
 
@@ -102,11 +102,28 @@ def far_face_dots(dots: AnchoredDots, config: Config) -> BoolArray:
     return np.asarray(far & ((b > config.scan.top_edge_m) | (b < 0.0)), dtype=bool)
 
 
-def far_face_classes(dots: AnchoredDots, config: Config) -> IntArray:
-    """Standoff class (``model.far_class``) of each ``far_face_dots`` dot; −1 for the others."""
+MIN_CLASS_DOTS = 10  # associated dots of one (edge, class) before it gets its offset
+
+
+def far_face_classes(
+    dots: AnchoredDots, config: Config, edge_of: IntArray | None = None
+) -> IntArray:
+    """Standoff class (``model.far_class``) of each ``far_face_dots`` dot; −1 for the others.
+
+    With the association ``edge_of``, only classes of an edge with at least
+    ``MIN_CLASS_DOTS`` dots: a handful (a corner's sweep) keeps its bound as a
+    shared σ term instead, which weighs it as little as one dot of σ = b.
+    """
     inward = None if dots.bias is None else np.asarray(dots.bias, dtype=float) < 0.0
-    cls = far_class(dots.range_m, inward)
-    return np.asarray(np.where(far_face_dots(dots, config), cls, -1), dtype=np.int64)
+    cls = np.where(far_face_dots(dots, config), far_class(dots.range_m, inward), -1)
+    if edge_of is not None:
+        e = np.asarray(edge_of, dtype=np.int64)
+        on = (cls >= 0) & (e >= 0)
+        code = np.where(on, e * FAR_CLASSES + cls, -1)
+        keys, counts = np.unique(code[on], return_counts=True)
+        few = keys[counts < MIN_CLASS_DOTS]
+        cls = np.where(on & ~np.isin(code, few), cls, -1)
+    return np.asarray(cls, dtype=np.int64)
 
 
 def far_offset_sigmas(
@@ -130,18 +147,29 @@ def far_offset_sigmas(
 
 
 def far_offset_priors(
-    model: WindowModel, config: Config, dots: AnchoredDots, edge_of: IntArray
+    model: WindowModel,
+    config: Config,
+    dots: AnchoredDots,
+    edge_of: IntArray,
+    also: Sequence[int] = (),
 ) -> gtsam.NonlinearFactorGraph:
-    """Zero-mean priors on the far-face offsets F_jc, σ from the scan geometry."""
+    """Zero-mean priors on the far-face offsets F_jc that dots (or the keys ``also``) use.
+
+    σ from the scan geometry (``far_offset_sigmas``). An offset no associated
+    dot uses is not in the graph: the solve leaves it at its value.
+    """
     g = gtsam.NonlinearFactorGraph()
     empty = config.scan.top_width_max_m / math.sqrt(3.0)
-    sig = far_offset_sigmas(
-        dots.bias, far_face_classes(dots, config), edge_of, model.n_edges, empty
-    )
+    cls = far_face_classes(dots, config, edge_of)
+    sig = far_offset_sigmas(dots.bias, cls, edge_of, model.n_edges, empty)
+    on = (cls >= 0) & (edge_of >= 0)
+    used = {far_key(int(j), int(c)) for j, c in zip(edge_of[on], cls[on], strict=True)}
     for j in range(model.n_edges):
         for c in range(FAR_CLASSES):
-            noise = gtsam.noiseModel.Isotropic.Sigma(1, float(sig[j, c]))
-            g.add(gtsam.PriorFactorVector(far_key(j, c), np.zeros(1), noise))
+            q = far_key(j, c)
+            if q in used or q in also:
+                noise = gtsam.noiseModel.Isotropic.Sigma(1, float(sig[j, c]))
+                g.add(gtsam.PriorFactorVector(q, np.zeros(1), noise))
     return g
 
 
@@ -348,7 +376,8 @@ def build_graph(
     graph.push_back(window_prior_graph)
     if config.window.calibrate_mount_rotation:
         graph.add(mount_rotation_prior(config))
-    graph.push_back(far_offset_priors(model, config, dots, edge_of))
+    in_summary = {int(q) for f in summary for q in f.keys()}  # noqa: SIM118 (gtsam method)
+    graph.push_back(far_offset_priors(model, config, dots, edge_of, tuple(in_summary)))
     for f in summary:
         graph.add(f)
     add_window_factors(
@@ -611,7 +640,7 @@ def add_window_factors(
     wc = config.window
     info = weights / rng_sigma**2
     rotation = wc.calibrate_mount_rotation
-    far = far_face_classes(dots, config)
+    far = far_face_classes(dots, config, edge_of)
     if grouped:
         add_keyframe_factors(
             graph, model, dots, edge_of, info, odometry, n, wc.calibrate_mount, rotation,

@@ -326,7 +326,8 @@ def _result(
         inl = ok & (weights > 0.5)
         sigma = dot_sigmas(dots, run.config, edge_of, r_final)
         # the far dots on a far-face offset F_jc: that offset is in the marginals
-        r_dis = r_final - far_offsets_of(values, edge_of, far_face_classes(dots, run.config))
+        cls = far_face_classes(dots, run.config, edge_of)
+        r_dis = r_final - far_offsets_of(values, edge_of, cls)
         edge_u = edge_disagreement_sigma(
             dots.range_m, r_dis, edge_of, inl, sigma, weights, wc.far_side_m, model.n_edges
         )
