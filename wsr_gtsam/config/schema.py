@@ -269,6 +269,10 @@ class WindowGraphConfig:
     # (core/window/assemble.py, far_offset_priors): the near face pins the edge and the
     # path, the far dots their offset. Off: their bounds enter as shared dot σ.
     far_face_offset: bool = True
+    # ... and for far dots bounded inward (a bead, the glass corner: scan.bead_height_m),
+    # in classes of their own; off by default: it costs the harsh accuracy scenario
+    # 0.6 mm of side where the bead's pinned shared σ term does better
+    far_face_offset_inward: bool = False
 
 
 @dataclass(frozen=True)

@@ -91,15 +91,18 @@ def far_face_dots(dots: AnchoredDots, config: Config) -> BoolArray:
     With ``window.far_face_offset``: every dot beyond ``window.far_side_m`` from
     the laser whose extraction bounds it outward by more than a bevelled top
     edge can (``scan.top_edge_m``: a lone ray that may have landed on the top at
-    a blind standoff), or inward (a bead, the glass corner). A bevel's few
-    millimetres stay a shared σ term that the data pin (``graph_dot_sigma``).
+    a blind standoff), and with ``window.far_face_offset_inward`` those bounded
+    inward (a bead, the glass corner). A bevel's or bead's few millimetres
+    otherwise stay a shared σ term that the data pin (``graph_dot_sigma``).
     """
     n = len(dots)
-    if not config.window.far_face_offset or dots.bias is None:
+    wc = config.window
+    if not wc.far_face_offset or dots.bias is None:
         return np.zeros(n, dtype=bool)
-    far = np.asarray(dots.range_m > config.window.far_side_m, dtype=bool)
+    far = np.asarray(dots.range_m > wc.far_side_m, dtype=bool)
     b = np.asarray(dots.bias, dtype=float)
-    return np.asarray(far & ((b > config.scan.top_edge_m) | (b < 0.0)), dtype=bool)
+    off = (b > config.scan.top_edge_m) | ((b < 0.0) & wc.far_face_offset_inward)
+    return np.asarray(far & off, dtype=bool)
 
 
 MIN_CLASS_DOTS = 10  # associated dots of one (edge, class) before it gets its offset
