@@ -107,3 +107,23 @@ def test_near_face_dots_are_on_the_face_or_say_how_far_they_may_be(
                 bad.append(f"{near:.3f} m: {err * 1e3:.1f} mm off, σ {sig * 1e3:.1f}")
     assert not bad, f"{len(bad)} near dots off the face beyond their σ, e.g. {bad[:5]}"
     assert n_seen > 0.8 * len(near_m)
+
+
+def test_a_far_point_is_bounded_by_a_top_width_only_where_its_rays_can_miss_the_face() -> None:
+    """Rays r²·δ/D apart on the face: wider than the in-band face (band floor up to the near
+    side's top, less the tilt allowance) → the point may be on the top (bound: the widest
+    top); narrower → a ray must have hit the face (0)."""
+    from wsr_gtsam.core.scan.rules import _blind_bound
+
+    cfg = ScanConfig()
+    origin = np.array([0.0, 0.0, 0.15])
+    step = np.deg2rad(0.78)
+    top = 0.017  # in band: 14 mm of face
+    far = np.array([0.0, 2.0, 0.01])  # rays ≈ 27 mm apart there
+    near = np.array([0.0, 0.5, 0.01])  # ≈ 7 mm
+    assert _blind_bound(far, origin, step, top, cfg) == cfg.top_width_max_m
+    assert _blind_bound(near, origin, step, top, cfg) == 0.0
+    assert _blind_bound(far, origin, step, 0.04, cfg) == 0.0  # a 37 mm face: always hit
+    tilted = ScanConfig(blind_tilt_rad=0.0087)  # 17 mm of the face lost to tilt at 2 m
+    assert _blind_bound(far, origin, step, 0.04, tilted) == cfg.top_width_max_m
+    assert _blind_bound(far, None, step, top, cfg) == 0.0  # no laser position: no geometry
