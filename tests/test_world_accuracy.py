@@ -111,8 +111,9 @@ def test_dark_gasket_world_within_bounds() -> None:
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
-    reason="blind standoff: the far faces, a few rays under the frame's top, still leave "
-    "a side beyond the bound, with a σ that does not cover it",
+    reason="blind standoff: the far faces, a few rays under the frame's top and biased "
+    "inward at their foot, still leave a side beyond the 3 mm bound (its σ now covers it "
+    "within 3σ, and the corners are within theirs)",
 )
 def test_blind_standoff_world_within_bounds() -> None:
     _check(BLIND)
