@@ -111,6 +111,8 @@ class WindowGraphResult:
     # not estimated (``window.calibrate_mount_rotation``)
     mount_rotation_rad: FloatArray = field(default_factory=lambda: np.zeros(3))
     mount_rotation_std_rad: FloatArray = field(default_factory=lambda: np.zeros(3))
+    # the far-face offsets F_jc the solve used: key → value (m, + outward)
+    far_offsets: dict[int, float] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -366,6 +368,7 @@ def _result(
         mount_lateral_std_m=mount_lat_std,
         mount_rotation_rad=mount_rot,
         mount_rotation_std_rad=mount_rot_std,
+        far_offsets=_far_offsets_in(graph, values),
         dots_xy=xy,
         dot_edge=edge_of,
         dot_residual=r_final,
@@ -380,6 +383,12 @@ def _result(
             "loops": len(run.problem.loops),
         },
     )
+
+
+def _far_offsets_in(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> dict[int, float]:
+    """The far-face offsets (key → m) among the graph's variables: where a warm start resumes."""
+    keys = [int(q) for q in graph.keyVector() if chr(gtsam.Symbol(int(q)).chr()) == "f"]
+    return {q: float(values.atVector(q)[0]) for q in keys}
 
 
 def dead_reckoning(start: FloatArray, edges: list[OdometryEdge], gyro: GyroData) -> FloatArray:

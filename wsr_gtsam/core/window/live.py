@@ -237,6 +237,8 @@ class LiveWindowGraph:
         model = make_window_model(res.shape.kind, len(res.shape.corners))
         values = gtsam.Values()
         model.insert(values, counter_clockwise(np.asarray(res.shape.corners, dtype=float)))
+        for q, f in res.far_offsets.items():  # the batch's far-face offsets
+            values.update(q, np.array([f]))
         self._prior = window_prior(model, values)
         insert_globals(
             values, self.config, res.calibration, res.mount_lateral_m, res.mount_rotation_rad,
