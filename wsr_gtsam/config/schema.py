@@ -182,6 +182,14 @@ class ScanConfig:
     # ... for a sparse face (too few rays for the dense rule) only when it is this near:
     # the followed frame (core/scan/rules.py, _above_bead)
     near_face_max_m: float = 0.5
+    # Tilt of the scan plane against the frame that nothing in one scan shows (a
+    # bracket's roll or pitch, the floor's slope): a far face's heights appear
+    # shifted by up to this × its lateral distance, so the in-band part of a low face
+    # seen from far may be that much smaller (core/scan/rules.py, _blind_bound). 0: the
+    # face's heights as the near side shows them; a bracket's 0.5° tolerance (0.0087)
+    # would mark most far faces beyond ~1.5 m as possibly blind and leave the sides to
+    # the odometry's distance scale.
+    blind_tilt_rad: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -284,6 +292,16 @@ class WindowGraphConfig:
     # each other (the robot follows the frame at one distance; a box is ≥ 0.1 m farther).
     initial_max_follow_m: float = 0.5
     initial_follow_spread_m: float = 0.1
+    # One offset F_j per edge, along its normal, shared by its far dots that may lie
+    # off the inner face (an outward bias bound: a bevelled top edge, a lone ray at a
+    # blind standoff that may be on the top), zero-mean with σ from those bounds
+    # (core/window/assemble.py, far_offset_priors): the near face pins the edge and the
+    # path, the far dots their offset. Off: their bounds enter as shared dot σ.
+    far_face_offset: bool = True
+    # ... and for far dots bounded inward (a bead, the glass corner: scan.bead_height_m),
+    # in classes of their own; off by default: it costs the harsh accuracy scenario
+    # 0.6 mm of side where the bead's pinned shared σ term does better
+    far_face_offset_inward: bool = False
 
 
 @dataclass(frozen=True)

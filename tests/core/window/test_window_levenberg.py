@@ -47,3 +47,17 @@ def test_a_start_at_the_minimum_takes_no_step() -> None:
     v.insert(key, gtsam.Pose2(1, 2, 0.3))
     got, iterations = levenberg_marquardt(graph, v, wa.lm_params(10, 1e-7))
     assert iterations == 0 and got.atPose2(key).equals(gtsam.Pose2(1, 2, 0.3), 0.0)
+
+
+def test_a_variable_no_factor_names_is_held_and_the_rest_solved() -> None:
+    """A value the graph does not use (an offset held for a later stage) stays as it is."""
+    graph = gtsam.NonlinearFactorGraph()
+    x, f = gtsam.symbol("x", 0), gtsam.symbol("f", 0)
+    graph.add(gtsam.PriorFactorPose2(x, gtsam.Pose2(1, 2, 0.3), gtsam.noiseModel.Unit.Create(3)))
+    v = gtsam.Values()
+    v.insert(x, gtsam.Pose2(0, 0, 0))
+    v.insert(f, np.array([0.004]))
+    got, iterations = levenberg_marquardt(graph, v, wa.lm_params(10, 1e-7))
+    assert iterations >= 1
+    assert got.atPose2(x).equals(gtsam.Pose2(1, 2, 0.3), 1e-6)
+    assert got.atVector(f)[0] == pytest.approx(0.004, abs=1e-12)

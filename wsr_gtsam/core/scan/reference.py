@@ -23,9 +23,11 @@ from wsr_gtsam.core.scan.rules import (
     _bead_seen,
     _behind_top,
     _below_band_face,
+    _blind_bound,
     _dot_sigma,
     _is_dense,
     _learned_top,
+    _lone_bias,
     _lone_ray_ok,
     _profile_bias,
     _stamp_name,
@@ -280,6 +282,14 @@ def frame_face_points_reference(
             face = np.asarray(kept, dtype=np.int64)
             picked[side], face_y[side] = rows[face], y_face
             bias[side] = [_profile_bias(float(v), top, config) for v in z[rows[face]]]
+            if not np.any(z[rows] >= top - margin):  # no ray of this side on the top
+                step = points.angle_step_rad
+                bias[side] = [
+                    _lone_bias(
+                        b, _blind_bound(points.xyz[int(r)], points.origin_m, step, top, config)
+                    )
+                    for r, b in zip(rows[face], bias[side], strict=True)
+                ]
             if not math.isfinite(top_learned) and np.sum(z[rows] >= top - margin) >= 2:
                 scan_top = top_learned = top  # a flat run of top above a face: the top
             continue

@@ -40,6 +40,7 @@ from wsr_gtsam.core.window.assemble import (
     dot_sigmas,
     extend_bias_segments,
     extend_keyframes,
+    far_face_classes,
     fixed_factors,
     grouped_factors,
     gyro_of,
@@ -66,6 +67,7 @@ from wsr_gtsam.core.window.model import (
     RectangleModel,
     WindowModel,
     X,
+    far_offsets_of,
     make_window_model,
     meet,
     mount_lateral_of,
@@ -114,6 +116,8 @@ class WindowGraphResult:
     # not estimated (``window.calibrate_mount_rotation``)
     mount_rotation_rad: FloatArray = field(default_factory=lambda: np.zeros(3))
     mount_rotation_std_rad: FloatArray = field(default_factory=lambda: np.zeros(3))
+    # the far-face offsets F_jc the solve used: key → value (m, + outward)
+    far_offsets: dict[int, float] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -352,8 +356,11 @@ def _result(
         # group's dots, which the graph's independent dot noise cannot show
         inl = ok & (weights > 0.5)
         sigma = dot_sigmas(dots, run.config, edge_of, r_final)
+        # the far dots on a far-face offset F_jc: that offset is in the marginals
+        cls = far_face_classes(dots, run.config, edge_of)
+        r_dis = r_final - far_offsets_of(values, edge_of, cls)
         edge_u = edge_disagreement_sigma(
-            dots.range_m, r_final, edge_of, inl, sigma, weights, wc.far_side_m, model.n_edges
+            dots.range_m, r_dis, edge_of, inl, sigma, weights, wc.far_side_m, model.n_edges
         )
         alpha, d = model.lines(values)
         extra_cov, extra_side_var = propagate_edge_offsets(model.corners(values), alpha, d, edge_u)
@@ -390,6 +397,7 @@ def _result(
         mount_lateral_std_m=mount_lat_std,
         mount_rotation_rad=mount_rot,
         mount_rotation_std_rad=mount_rot_std,
+        far_offsets=_far_offsets_in(graph, values),
         dots_xy=xy,
         dot_edge=edge_of,
         dot_residual=r_final,
@@ -404,6 +412,12 @@ def _result(
             "loops": len(run.problem.loops),
         },
     )
+
+
+def _far_offsets_in(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> dict[int, float]:
+    """The far-face offsets (key → m) among the graph's variables: where a warm start resumes."""
+    keys = [int(q) for q in graph.keyVector() if chr(gtsam.Symbol(int(q)).chr()) == "f"]
+    return {q: float(values.atVector(q)[0]) for q in keys}
 
 
 def dead_reckoning(start: FloatArray, edges: list[OdometryEdge], gyro: GyroData) -> FloatArray:

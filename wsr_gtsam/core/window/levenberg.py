@@ -35,6 +35,12 @@ def levenberg_marquardt(
     """
     ordering = gtsam.Ordering.ColamdNonlinearFactorGraph(graph)
     dims = [(int(q), _dim(initial, int(q))) for q in initial.keys()]  # noqa: SIM118
+    # a variable no factor names (held for a later stage) gets only its damping term:
+    # it must be in the ordering too, or every solve fails as indeterminate
+    in_graph = {int(q) for q in graph.keyVector()}
+    for q, _ in dims:
+        if q not in in_graph:
+            ordering.push_back(q)
     values = initial
     error = graph.error(values)
     lam, factor = params.getlambdaInitial(), params.getlambdaFactor()

@@ -45,6 +45,7 @@ from wsr_gtsam.core.window.assemble import (
     dot_sigmas,
     dot_summaries,
     extend_bias_segments,
+    far_face_classes,
     fixed_factors,
     irls_weights,
     mount_rotation_prior,
@@ -244,8 +245,11 @@ class FixedLagStages:
         sigma = dot_sigmas(sub, run.config, edge_of, r)
         info = irls_weights(r, edge_of >= 0, sigma, run.config) / sigma**2
         terms: dict[int, list[tuple[int, FloatArray]]] = {}
-        use = np.ones(len(sub), dtype=bool)
-        for k, j, rows in dot_summaries(sub, edge_of, info, self.mount, self.rotation, use):
+        # Far dots that lie on an edge's far-face offset F_jc (``far_face_classes``) are
+        # left to the last stage, which holds those offsets: here they would pull the
+        # edge by their bias.
+        use = far_face_classes(sub, run.config, edge_of) < 0
+        for k, j, rows, _ in dot_summaries(sub, edge_of, info, self.mount, self.rotation, use):
             terms.setdefault(k, []).append((j, rows))
         mount = self._mount_state()
         for blk in blocks:
