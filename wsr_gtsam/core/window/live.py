@@ -54,8 +54,8 @@ from wsr_gtsam.core.window.assemble import (
     build_graph,
     dot_sigmas,
     extend_bias_segments,
-    extend_keyframes,
     fixed_factors,
+    graph_dot_sigma,
     grouped_factors,
     gyro_of,
     insert_globals,
@@ -63,6 +63,7 @@ from wsr_gtsam.core.window.assemble import (
     lm_params,
     longest_edge_heading,
     odometry_terms,
+    predict_pose,
     residual_rms,
     signed_to_edges,
     window_prior,
@@ -79,11 +80,17 @@ from wsr_gtsam.core.window.model import (
     make_window_model,
     mount_lateral_of,
     mount_rotation_of,
-    poses_of,
 )
-from wsr_gtsam.core.window.problem import GyroData, OdometryEdge, WindowProblem, odometry_edges
+from wsr_gtsam.core.window.problem import (
+    AnchoredDots,
+    GyroData,
+    OdometryEdge,
+    WindowProblem,
+    odometry_edges,
+)
+from wsr_gtsam.core.window.summarised import SummarisedDots
 from wsr_gtsam.errors import EstimationError
-from wsr_gtsam.types import FloatArray, IntArray
+from wsr_gtsam.types import BoolArray, FloatArray, IntArray
 
 log = logging.getLogger(__name__)
 
@@ -93,15 +100,23 @@ Signature = tuple[str, tuple[int, ...]]
 
 @dataclass
 class _Warm:
-    """What ``LiveWindowGraph.graph_for`` built a warm refresh's graph from."""
+    """What ``LiveWindowGraph.graph_for`` built a warm refresh's graph from.
 
-    values: gtsam.Values  # the previous solution extended by the new keyframes
+    Dot arrays cover the problem's dots from ``d0`` on: those before belong to
+    summarised keyframes and are frozen (``summarised.SummarisedDots``); the
+    few after ``d0`` that do too (a scan that straddles the cut) get weight 0.
+    """
+
+    values: gtsam.Values  # the previous solution's active part extended by the new keyframes
     fixed: list[tuple[gtsam.NonlinearFactor, Signature]]
     gyro: GyroData | None
-    edge_of: IntArray  # (D,) edge of each dot, −1: none
-    weights: FloatArray  # (D,) IRLS weights (all keyframes)
-    sigma: FloatArray  # (D,) σ of each dot at this association (m)
+    dots: AnchoredDots  # (D_t) the problem's dots from ``d0`` on (views)
+    active: BoolArray  # (D_t,) of an active keyframe (the others are in the summary)
+    edge_of: IntArray  # (D_t,) edge of each dot, −1: none
+    weights: FloatArray  # (D_t,) IRLS weights, 0 off the active keyframes
+    sigma: FloatArray  # (D_t,) σ of each dot at this association (m)
     n_old: int  # keyframes of the previous solution
+    poses: FloatArray  # (N, 3) held, previous and predicted keyframes (odom)
 
 
 @dataclass(frozen=True)
@@ -173,11 +188,14 @@ class LiveWindowGraph:
         self.slide_keyframes = step
         self.relinearize_m = relinearize_m
         self.relinearize_calibration = relinearize_calibration
-        self._values: gtsam.Values | None = None
+        self._values: gtsam.Values | None = None  # the solution's active keyframes and globals
+        self._poses = np.zeros((0, 3))  # (N, 3) the solution's keyframes, held ones included
         self._model: WindowModel | None = None
         self._prior: gtsam.NonlinearFactorGraph | None = None
         self._edges: list[OdometryEdge] = []
         self._key_stamps = np.zeros(0, dtype=np.int64)
+        self._n_dots = 0  # dots of the previous problem
+        self._last_dot_stamp = 0  # ... and the stamp of its last one
         self.n_seeds = 0
         self.n_warm = 0
         self.n_resummaries = 0  # full refreshes forced by a moved linearisation point
@@ -185,8 +203,15 @@ class LiveWindowGraph:
         self._clear_summary()
 
     def _clear_summary(self) -> None:
+        """No summary: every keyframe active again (their held poses back in the values)."""
+        values = getattr(self, "_values", None)
+        for k in range(getattr(self, "_k0", 0)):
+            if values is not None and not values.exists(X(k)):
+                values.insert(X(k), gtsam.Pose2(*self._poses[k]))
         self._k0 = 0  # keyframes < k0 are summarised
         self._nb0 = 0  # gyro bias segments < nb0 are summarised
+        self._d0 = 0  # dots < d0 (those of keyframes < k0) are frozen in ``_old``
+        self._old = SummarisedDots()
         self._summary: list[gtsam.NonlinearFactor] = []
         self._absorbed: set[Signature] = set()
         self._lin_corners: FloatArray | None = None
@@ -206,10 +231,12 @@ class LiveWindowGraph:
     def reset(self) -> None:
         """Forget the solution: the next update seeds afresh."""
         self._values = None
+        self._poses = np.zeros((0, 3))
         self._model = None
         self._prior = None
         self._edges = []
         self._key_stamps = np.zeros(0, dtype=np.int64)
+        self._n_dots = 0
         self._clear_summary()
 
     def update(self, problem: WindowProblem) -> LiveWindowEstimate:
@@ -245,7 +272,9 @@ class LiveWindowGraph:
         for k, p in enumerate(res.poses):
             values.insert(X(k), gtsam.Pose2(*p))
         self._values, self._model = values, model
+        self._poses = np.asarray(res.poses, dtype=float).copy()
         self._key_stamps = np.asarray(problem.key_stamps_ns, dtype=np.int64).copy()
+        self._mark_dots(problem.dots)
         self._edges = odometry_edges(
             problem.odom_stamps_ns, problem.odom_poses, problem.key_stamps_ns
         )
@@ -266,6 +295,11 @@ class LiveWindowGraph:
         )
 
     # ------------------------------------------------------------------ warm
+
+    def _mark_dots(self, dots: AnchoredDots) -> None:
+        """Remember how many dots this problem had (the next must extend them)."""
+        self._n_dots = len(dots)
+        self._last_dot_stamp = int(dots.stamps_ns[-1]) if len(dots) else 0
 
     def _extend_edges(self, problem: WindowProblem) -> list[OdometryEdge]:
         """Odometry edges of all keyframes; only the new ones are cut from the raw odometry.
@@ -329,7 +363,8 @@ class LiveWindowGraph:
             elif sig in self._absorbed:
                 continue
             elif not self._gone(X(lp.e)):
-                prior = gtsam.PriorFactorPose2(X(lp.e), values.atPose2(X(lp.s)).compose(rel), cov)
+                held = gtsam.Pose2(*self._poses[lp.s])
+                prior = gtsam.PriorFactorPose2(X(lp.e), held.compose(rel), cov)
                 out.append((prior, sig))
             else:
                 self.n_dropped += 1
@@ -339,7 +374,9 @@ class LiveWindowGraph:
         """The graph the next warm refresh solves over ``problem``, and what it was built from.
 
         Needs a previous solution (``n_keyframes > 0``); changes nothing but the
-        cached odometry edges and the late-factor count.
+        cached odometry edges and the late-factor count. Only the active part is
+        read: the new keyframes, the dots of active keyframes (a tail of the
+        problem's, which only grow at the end) and their factors.
         """
         if self._values is None or self._model is None or self._prior is None:
             raise EstimationError("live window graph: no solution to refresh yet")
@@ -347,14 +384,16 @@ class LiveWindowGraph:
         values, model = gtsam.Values(self._values), self._model
         ks = np.asarray(problem.key_stamps_ns, dtype=np.int64)
         N, n_old, k0 = len(ks), len(self._key_stamps), self._k0
+        dots = self._active_dots(problem.dots)
         edges = self._extend_edges(problem)
         gyro = gyro_of(problem, config) if values.exists(KEY_G) else None
         extend_bias_segments(values, gyro, N)
         poses = np.empty((N, 3))
-        poses[:n_old] = poses_of(values, n_old)
-        extend_keyframes(values, poses, edges, gyro, n_old, N)
+        poses[:n_old] = self._poses
+        for k in range(n_old, N):  # as assemble.extend_keyframes, for the new ones only
+            poses[k] = predict_pose(poses[k - 1], edges[k - 1], values, gyro, k - 1)
+            values.insert(X(k), gtsam.Pose2(*poses[k]))
 
-        dots = problem.dots
         xy = dots.world(poses, mount_lateral_of(values), mount_rotation_of(values))
         orig = compose_points(poses[dots.key], dots.origin)
         # the old keyframes sit near the answer already: the batch's final gate;
@@ -362,10 +401,11 @@ class LiveWindowGraph:
         edge_of, r = associate(xy, orig, model.corners(values), max(wc.initial_gate_m, wc.gate_m))
         old = dots.key < n_old
         edge_of = np.where(old & ~(np.abs(np.nan_to_num(r, nan=np.inf)) <= wc.gate_m), -1, edge_of)
-        sigma = dot_sigmas(dots, config, edge_of, r)
+        active = dots.key >= k0
+        sigma = self._sigmas(dots, active, edge_of, r)
         weights = irls_weights(r, edge_of >= 0, sigma, config)
         # only the dots of active keyframes enter the graph; the others are in the summary
-        active_w = np.where(dots.key >= k0, weights, 0.0)
+        weights = np.where(active, weights, 0.0)
         grouped = grouped_factors(config)
         fixed = self._fixed_active(problem, edges, gyro, N, grouped, values)
         base = gtsam.NonlinearFactorGraph()
@@ -373,10 +413,43 @@ class LiveWindowGraph:
             base.add(f)
         odo_terms = odometry_terms(config, edges, gyro, N, k0) if grouped else []
         graph = build_graph(
-            base, self._prior, config, model, dots, edge_of, active_w, sigma, odo_terms, N,
+            base, self._prior, config, model, dots, edge_of, weights, sigma, odo_terms, N,
             k0=k0, summary=self._summary,
         )  # fmt: skip
-        return graph, _Warm(values, fixed, gyro, edge_of, weights, sigma, n_old)
+        warm = _Warm(values, fixed, gyro, dots, active, edge_of, weights, sigma, n_old, poses)
+        return graph, warm
+
+    def _active_dots(self, dots: AnchoredDots) -> AnchoredDots:
+        """The problem's dots from ``d0`` on, as views (those before are frozen).
+
+        The problem's dots must extend the previous problem's (as
+        ``problem_of_run`` and the live snapshots give them): else
+        ``EstimationError``, and the caller seeds afresh.
+        """
+        n_prev, d0 = self._n_dots, self._d0
+        if len(dots) < n_prev or (
+            n_prev > 0 and int(dots.stamps_ns[n_prev - 1]) != self._last_dot_stamp
+        ):
+            raise EstimationError("live window graph: the dots are not the previous ones extended")
+        return _tail(dots, d0)
+
+    def _sigmas(
+        self, dots: AnchoredDots, active: BoolArray, edge_of: IntArray, r: FloatArray
+    ) -> FloatArray:
+        """σ of the ``active`` dots, the frozen ones in their profile-bias groups (``dot_sigmas``).
+
+        The others (summarised, counted among the frozen) get their own σ only.
+        """
+        if self._old.n_summarised == 0:
+            return dot_sigmas(dots, self.config, edge_of, r)
+        wc = self.config.window
+        sigma = graph_dot_sigma(
+            dots.range_m, dots.sigma, None, None, wc.dot_sigma_m, wc.dot_sigma_per_m
+        )
+        if np.any(active):
+            sub = dots.select(active)
+            sigma[active] = self._old.sigmas(sub, self.config, edge_of[active], r[active])
+        return sigma
 
     def _warm(self, problem: WindowProblem, t0: float) -> LiveWindowEstimate:
         assert self._model is not None
@@ -399,24 +472,31 @@ class LiveWindowGraph:
         opt = gtsam.LevenbergMarquardtOptimizer(graph, active, lm_params(self.max_iterations, 1e-5))
         solved = opt.optimize()
         values.update(solved)
-        poses = poses_of(values, N)
-        if not np.all(np.isfinite(poses)):
+        poses = w.poses
+        poses[k0:] = _poses_from(values, k0, N)
+        if not np.all(np.isfinite(poses[k0:])):
             raise EstimationError("live window graph: the warm solve diverged")
         error = float(graph.error(solved))
         n_variables = int(solved.size())
+        xy = w.dots.world(poses, mount_lateral_of(values), mount_rotation_of(values))
+        old = self._old
+        shape = _quick_shape(model, values, xy, w.edge_of, w.weights, old)
+        dots_xy = np.concatenate([old.xy.view(), xy]) if len(old.xy) else xy
+        dot_edge = np.concatenate([old.edge.view(), w.edge_of]) if len(old.edge) else w.edge_of
         self._check_linearisation_point(values)
-        self._maybe_slide(graph, w.fixed, values, N, w.gyro)
+        self._poses = poses
+        self._maybe_slide(graph, w, values, N, xy)
         self._values = values
         self._key_stamps = ks.copy()
+        self._mark_dots(problem.dots)
         self.n_warm += 1
-        xy = problem.dots.world(poses, mount_lateral_of(values), mount_rotation_of(values))
         return LiveWindowEstimate(
             stamps_ns=ks.copy(),
-            poses=poses,
-            shape=_quick_shape(model, values, xy, w.edge_of, w.weights),
+            poses=poses.copy(),
+            shape=shape,
             calibration=np.asarray(values.atVector(KEY_C), dtype=float),
-            dots_xy=xy,
-            dot_edge=w.edge_of,
+            dots_xy=dots_xy,
+            dot_edge=dot_edge,
             mode="warm",
             iterations=int(opt.iterations()),
             new_keyframes=N - w.n_old,
@@ -439,16 +519,17 @@ class LiveWindowGraph:
     def _maybe_slide(
         self,
         graph: gtsam.NonlinearFactorGraph,
-        fixed: list[tuple[gtsam.NonlinearFactor, Signature]],
+        w: _Warm,
         values: gtsam.Values,
         N: int,
-        gyro: GyroData | None,
+        xy: FloatArray,
     ) -> None:
         """Summarise the oldest keyframes when more than the window plus a slide are active.
 
         The cut falls on a block boundary, so a block factor never straddles it;
         rounded up, so at most ``window_keyframes`` stay active. No slide when
-        the next refresh re-summarises all anyway.
+        the next refresh re-summarises all anyway. ``xy``: the active dots
+        placed by this refresh's solution.
         """
         block = max(self.config.window.factor_block_keyframes, 1)
         k0 = self._k0
@@ -461,7 +542,37 @@ class LiveWindowGraph:
             and N - k0 > self.window_keyframes + self.slide_keyframes
             and k1 > k0
         ):
-            self._marginalize(graph, fixed, values, k1, gyro)
+            self._freeze_dots(w, values, k1, xy)
+            self._marginalize(graph, w.fixed, values, k1, w.gyro)
+
+    def _freeze_dots(self, w: _Warm, values: gtsam.Values, k1: int, xy: FloatArray) -> None:
+        """Freeze the dots of keyframes [k0, k1) at this refresh's solution (``SummarisedDots``).
+
+        Associated again at the solution, as the next refresh would have done
+        for them (their poses are held from now on); σ and weights as the
+        active dots get them. The dots up to the first of a keyframe ≥ k1 leave
+        the tail (their placement and edge frozen for the displayed estimate).
+        """
+        assert self._model is not None
+        wc = self.config.window
+        dots, edge_out = w.dots, w.edge_of.copy()
+        leave = w.active & (dots.key < k1)
+        if np.any(leave):
+            sub = dots.select(leave)
+            xy_l = xy[leave]
+            orig = compose_points(self._poses[sub.key], sub.origin)
+            corners = self._model.corners(values)
+            edge, r = associate(xy_l, orig, corners, max(wc.initial_gate_m, wc.gate_m))
+            edge = np.where(np.abs(np.nan_to_num(r, nan=np.inf)) <= wc.gate_m, edge, -1)
+            sigma = self._sigmas(sub, np.ones(len(sub), dtype=bool), edge, r)
+            weights = irls_weights(r, edge >= 0, sigma, self.config)
+            bias = sub.bias if wc.profile_bias else None
+            self._old.add_statistics(xy_l, edge, r, bias, weights > 0.5, self._model.n_edges)
+            edge_out[leave] = edge
+        later = np.flatnonzero(dots.key >= k1)
+        cut = int(later[0]) if len(later) else len(dots)
+        self._old.add_placed(xy[:cut], edge_out[:cut])
+        self._d0 += cut
 
     # ------------------------------------------------------------------ summary
 
@@ -501,6 +612,8 @@ class LiveWindowGraph:
             _copy_value(lin, values, q)
         self._summary = [gtsam.LinearContainerFactor(marginal, lin)]
         self._absorbed.update(fixed_sigs)
+        for k in range(self._k0, k1):  # held from now on in ``_poses``
+            values.erase(X(k))
         self._k0, self._nb0 = k1, nb1
         assert self._model is not None
         self._lin_corners = self._model.corners(values)
@@ -521,15 +634,63 @@ def _copy_value(dst: gtsam.Values, src: gtsam.Values, key: int) -> None:
         dst.insert(key, src.atVector(key))
 
 
+def _tail(dots: AnchoredDots, d0: int) -> AnchoredDots:
+    """The dots from index ``d0`` on, as views (no copy)."""
+    if d0 == 0:
+        return dots
+    return AnchoredDots(
+        *(None if a is None else a[d0:] for a in _fields(dots))  # type: ignore[arg-type]
+    )
+
+
+def _head(dots: AnchoredDots, n: int) -> AnchoredDots:
+    """The first ``n`` dots, as views (no copy)."""
+    return AnchoredDots(*(None if a is None else a[:n] for a in _fields(dots)))  # type: ignore[arg-type]
+
+
+def _fields(dots: AnchoredDots) -> tuple[FloatArray | IntArray | None, ...]:
+    return (
+        dots.key, dots.offset, dots.origin, dots.side, dots.stamps_ns, dots.lateral,
+        dots.drop, dots.sigma, dots.bias,
+    )  # fmt: skip
+
+
+def _poses_from(values: gtsam.Values, a: int, b: int) -> FloatArray:
+    """Keyframes a … b−1 as a (b−a, 3) array (odom, m, rad)."""
+    out = np.empty((b - a, 3))
+    for k in range(a, b):
+        p = values.atPose2(X(k))
+        out[k - a] = (p.x(), p.y(), p.theta())
+    return out
+
+
 def _quick_shape(
-    model: WindowModel, values: gtsam.Values, xy: FloatArray, edge_of: IntArray, weights: FloatArray
+    model: WindowModel,
+    values: gtsam.Values,
+    xy: FloatArray,
+    edge_of: IntArray,
+    weights: FloatArray,
+    old: SummarisedDots | None = None,
 ) -> WindowShape:
-    """The solved window as a ``WindowShape`` without marginals (σ NaN), like ``_shape``."""
+    """The solved window as a ``WindowShape`` without marginals (σ NaN), like ``_shape``.
+
+    The residual RMS over the active dots ``xy`` and the frozen inliers ``old``.
+    """
     corners = model.corners(values)
     m = len(corners)
     res = np.where(edge_of >= 0, signed_to_edges(model, values, xy, edge_of), np.nan)
     inl = (edge_of >= 0) & (weights > 0.5)
-    rms, edge_rms = residual_rms(res, edge_of, inl, m)
+    n_old, sq_old = (
+        (np.zeros(m), np.zeros(m)) if old is None else old.residual_squares(model, values)
+    )
+    if not np.any(n_old):
+        rms, edge_rms = residual_rms(res, edge_of, inl, m)
+    else:
+        e = edge_of[inl]
+        cnt = np.bincount(e, minlength=m)[:m] + n_old
+        sq = np.bincount(e, weights=res[inl] ** 2, minlength=m)[:m] + sq_old
+        rms = float(np.sqrt(sq.sum() / cnt.sum()))
+        edge_rms = np.where(cnt > 0, np.sqrt(sq / np.maximum(cnt, 1)), np.nan)
     lengths = np.linalg.norm(np.roll(corners, -1, axis=0) - corners, axis=1)
     sides = (
         np.sort(np.asarray(values.atVector(KEY_S), dtype=float))
@@ -547,6 +708,6 @@ def _quick_shape(
         edge_rms_m=edge_rms,
         sides_std_m=np.full(len(sides), np.nan),
         corners_std_m=np.full((m, 2), np.nan),
-        n_dots=int(inl.sum()),
+        n_dots=int(inl.sum() + n_old.sum()),
         uncertainty_method="none (live warm refresh of the window graph, no marginals)",
     )
