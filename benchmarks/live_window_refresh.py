@@ -47,10 +47,11 @@ import numpy as np
 
 from benchmarks.provenance import code_version
 from wsr_gtsam.config import preset
-from wsr_gtsam.core.window import LiveWindowEstimate, LiveWindowGraph, problem_from_estimator
+from wsr_gtsam.core.window import LiveWindowEstimate, LiveWindowGraph
 from wsr_gtsam.errors import EstimationError
 from wsr_gtsam.io.log import LogReader
 from wsr_gtsam.live import LiveOptions, LiveResult, LiveRunner, ReplaySource
+from wsr_gtsam.live.snapshot import ProblemSnapshots
 from wsr_gtsam.pipeline import mount_from, run_records
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -147,7 +148,7 @@ def long_drive(path: Path, every_s: float = 1.0) -> tuple[list[Tick], LiveWindow
     with LogReader(path, cfg.topics) as reader:
         mount, _ = mount_from(cfg, reader.mount)
         est, tracker, _ = run_records([], cfg, mount)
-        sensor = (float(mount.translation[0]), float(mount.translation[1]))
+        snapshots = ProblemSnapshots(est, tracker)  # as LiveRunner takes them
         t0: int | None = None
         due = every_s
         for r in reader.records():
@@ -159,7 +160,7 @@ def long_drive(path: Path, every_s: float = 1.0) -> tuple[list[Tick], LiveWindow
             due += every_s
             t = time.perf_counter()
             try:
-                problem = problem_from_estimator(est, tracker.faces, sensor)
+                problem = snapshots.take()
                 snap = time.perf_counter() - t
                 a = full.update(problem)
                 b = slide.update(problem)

@@ -67,13 +67,13 @@ from wsr_gtsam.core.window import (
     LiveWindowEstimate,
     LiveWindowGraph,
     WindowProblem,
-    problem_of_run,
 )
 from wsr_gtsam.errors import ConfigError, EstimationError, InputError, WsrError
 from wsr_gtsam.io import ros_types as rt
 from wsr_gtsam.io.log import LogWriter
 from wsr_gtsam.live.reorder import ReorderBuffer
 from wsr_gtsam.live.results import LatencyStats, LiveResult, write_live_result
+from wsr_gtsam.live.snapshot import ProblemSnapshots
 from wsr_gtsam.live.sources import Source
 from wsr_gtsam.live.threads import END, Handoff, WindowWorker
 from wsr_gtsam.pipeline import (
@@ -224,6 +224,7 @@ class LiveRunner:
                 window_keyframes=options.window_keyframes,
             )
             self._window = WindowWorker(graph, threaded=options.window_thread)
+        self._snapshots = ProblemSnapshots(self.estimator, self.tracker)
         self._window_next: int | None = None  # stamp at which the next refresh is due
         self._window_pending = False
         self._window_lat: list[float] = []
@@ -558,11 +559,15 @@ class LiveRunner:
             self._collect_window()
 
     def _window_problem(self) -> WindowProblem:
-        """The window graph's problem over everything received so far (copies: the worker's)."""
+        """The window graph's problem over everything received so far (append-only views).
+
+        ``ProblemSnapshots`` anchors only the dots received since the last one:
+        equal to ``problem_of_run`` at a cost that does not grow with the drive.
+        """
         est = self.estimator
         if len(est.keyframes) < 2:
             raise EstimationError("live window graph: fewer than 2 keyframes")
-        return problem_of_run(est, self.tracker)
+        return self._snapshots.take()
 
     def _collect_window(self) -> None:
         """Publish finished frame-aware refreshes (sink stage "window_graph", /wsr/window)."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+import gtsam
 import numpy as np
 import pytest
 
@@ -16,9 +17,14 @@ from wsr_gtsam.core.window import (
     WindowProblem,
     problem_from_estimator,
 )
+from wsr_gtsam.core.window.assemble import graph_dot_sigma, gyro_of, signed_to_edges
+from wsr_gtsam.core.window.model import make_window_model
+from wsr_gtsam.core.window.problem import AnchoredDots
+from wsr_gtsam.core.window.summarised import SummarisedDots, union_mad, union_median
 from wsr_gtsam.errors import EstimationError
 from wsr_gtsam.io.log import LogReader
 from wsr_gtsam.pipeline import mount_from, run_records
+from wsr_gtsam.types import FloatArray
 
 RECORDING = Path(__file__).resolve().parents[3] / "recordings" / "paper_900x1800.mcap"
 W = 60  # small, so the 3-lap recording (≈ 400 keyframes) slides several times
@@ -182,3 +188,95 @@ def test_snapshots_from_the_growing_arrays_equal_the_per_scan_ones() -> None:
     assert len(est.odometry().poses) > len(fast.odom_poses)  # the drive went on
     np.testing.assert_array_equal(fast.odom_poses, frozen["odom"])
     np.testing.assert_array_equal(fast.imu_yaw_rate, frozen["imu"])
+
+
+def test_the_windowed_gyro_data_equals_the_whole_logs_on_the_active_part(
+    problems: list[WindowProblem],
+) -> None:
+    """After slides, ``gyro_for`` reads a few segments of samples: same turns, segments, priors."""
+    cfg = preset("default")
+    graph = LiveWindowGraph(cfg, window_keyframes=W)
+    for p in problems[:9]:
+        graph.update(p)
+    k0 = graph.first_active
+    assert k0 > 0
+    p = problems[9]
+    got, ref = graph.gyro_for(p), gyro_of(p, cfg)
+    assert got is not None and ref is not None
+    np.testing.assert_allclose(got.turn[k0:], ref.turn[k0:], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(got.dt[k0:], ref.dt[k0:], rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(got.segment, ref.segment)
+    assert got.n_segments == ref.n_segments
+    np.testing.assert_array_equal(np.asarray(got.steps), np.asarray(ref.steps))
+    first = ref.segment[k0]
+    want = [q for q in ref.stationary_bias if q[0] >= first]
+    assert len(got.stationary_bias) == len(want)
+    for a, b in zip(got.stationary_bias, want, strict=True):
+        assert a[0] == b[0]
+        np.testing.assert_allclose(a[1:], b[1:], rtol=1e-9)
+
+
+def _synthetic_dots(rng: np.random.Generator, n: int) -> tuple[AnchoredDots, FloatArray]:
+    """Dots with profile-bias bounds of both signs and none, and their signed residuals."""
+    bias = rng.choice([-1.0, 0.0, 1.0], size=n) * rng.uniform(1e-3, 4e-3, size=n)
+    dots = AnchoredDots(
+        key=np.zeros(n, dtype=np.int64),
+        offset=rng.uniform(-1.0, 1.0, size=(n, 2)),
+        origin=np.zeros((n, 2)),
+        side=np.ones(n, dtype=np.int8),
+        stamps_ns=np.arange(n, dtype=np.int64),
+        sigma=np.where(rng.random(n) < 0.5, np.nan, 1e-3),
+        bias=bias,
+    )
+    return dots, 0.5 * bias + rng.normal(0.0, 1e-3, size=n)
+
+
+def test_the_frozen_dots_statistics_equal_a_recomputation_over_all_dots() -> None:
+    """σ with the frozen dots in their groups, and the residual RMS, as if all dots were given."""
+    cfg = preset("default")
+    wc = cfg.window
+    rng = np.random.default_rng(3)
+    dots, r = _synthetic_dots(rng, 3000)
+    edge = rng.integers(-1, 4, size=len(dots))
+    r = np.where(edge >= 0, r, np.nan)
+    n_old = 2200
+    old = SummarisedDots()
+    xy = rng.uniform(-1.0, 1.0, size=(len(dots), 2))
+    inlier = rng.random(len(dots)) < 0.8
+    head = dots.select(np.arange(len(dots)) < n_old)
+    old.add_statistics(xy[:n_old], edge[:n_old], r[:n_old], head.bias, inlier[:n_old], 4)
+    tail = dots.select(np.arange(len(dots)) >= n_old)
+    got = old.sigmas(tail, cfg, edge[n_old:], r[n_old:])
+    ref = graph_dot_sigma(
+        dots.range_m, dots.sigma, dots.bias, edge, wc.dot_sigma_m, wc.dot_sigma_per_m, r
+    )[n_old:]
+    np.testing.assert_allclose(got, ref, rtol=1e-12)
+    # the pinning did act (σ below the unpinned bound on some dots)
+    unpinned = graph_dot_sigma(
+        dots.range_m, dots.sigma, dots.bias, edge, wc.dot_sigma_m, wc.dot_sigma_per_m
+    )[n_old:]
+    assert np.any(got < unpinned - 1e-6)
+    # the frozen inliers' Σ residual² at another window, from the kept sums
+    model = make_window_model("rectangle", 4)
+    values = gtsam.Values()
+    model.insert(values, np.array([[0.0, 0.0], [0.9, 0.05], [0.85, 1.85], [-0.05, 1.8]]))
+    n, sq = old.residual_squares(model, values)
+    use = inlier[:n_old] & (edge[:n_old] >= 0)
+    res = signed_to_edges(model, values, xy[:n_old], edge[:n_old])
+    for j in range(4):
+        on = use & (edge[:n_old] == j)
+        assert n[j] == on.sum()
+        np.testing.assert_allclose(sq[j], np.sum(res[on] ** 2), rtol=1e-9)
+
+
+def test_medians_of_two_sorted_parts_equal_numpys() -> None:
+    rng = np.random.default_rng(5)
+    for t in range(40):
+        a = np.sort(rng.normal(size=int(rng.integers(0, 500))))
+        b = np.sort(rng.normal(0.3, 1.0, size=int(rng.integers(1, 60))))
+        if t % 4 == 0:  # ties
+            a, b = np.round(a, 1), np.round(b, 1)
+        u = np.concatenate([a, b])
+        m = union_median(a, b)
+        assert m == np.median(u)
+        assert union_mad(a, b, m) == np.median(np.abs(u - m))

@@ -86,6 +86,7 @@ from wsr_gtsam.core.window.problem import (
     GyroData,
     OdometryEdge,
     WindowProblem,
+    gyro_data,
     odometry_edges,
 )
 from wsr_gtsam.core.window.summarised import SummarisedDots
@@ -93,6 +94,9 @@ from wsr_gtsam.errors import EstimationError
 from wsr_gtsam.types import BoolArray, FloatArray, IntArray
 
 log = logging.getLogger(__name__)
+
+GYRO_MARGIN_SEGMENTS = 3
+"""Bias segments of gyro samples a sliding refresh reads before its first active edge."""
 
 Signature = tuple[str, tuple[int, ...]]
 """A fixed factor's identity across refreshes: its type name and keys."""
@@ -315,6 +319,57 @@ class LiveWindowGraph:
             self._edges += odometry_edges(ot[i0:], problem.odom_poses[i0:], ks[n_have - 1 :])
         return self._edges
 
+    def gyro_for(self, problem: WindowProblem) -> GyroData | None:
+        """``gyro_of(problem)`` as far as the next warm refresh reads it.
+
+        Before any slide, all of it. After one, ``gyro_data`` runs on the
+        samples from ``GYRO_MARGIN_SEGMENTS`` bias segments before the first
+        active edge on, its segments numbered as the whole log's
+        (``segment_origin_ns``): the active edges' turns, every segment, the
+        stationary priors of the active segments; the summarised edges get
+        none (not read). A stationary period longer than the margin that began
+        before it would be cut short (its bias prior from the part inside).
+        """
+        cfg, wc, k0 = self.config, self.config.window, self._k0
+        if k0 == 0:
+            return gyro_of(problem, cfg)
+        if not wc.use_imu or problem.imu_stamps_ns is None or problem.imu_yaw_rate is None:
+            return None
+        it = np.asarray(problem.imu_stamps_ns, dtype=np.int64)
+        ks = np.asarray(problem.key_stamps_ns, dtype=np.int64)
+        # the segments exactly as gyro_data numbers them over the whole log
+        tk = (ks - it[0]) * 1e-9
+        raw = np.floor((tk[:-1] - tk[0]) / max(wc.bias_segment_s, 1e-9)).astype(np.int64)
+        occupied, seg = np.unique(raw, return_inverse=True)
+        seg = seg.astype(np.int64)
+        steps = np.diff(occupied).astype(np.int64) if len(occupied) > 1 else None
+        k0 = min(k0, len(raw) - 1)
+        kw = min(int(np.searchsorted(raw, raw[k0] - GYRO_MARGIN_SEGMENTS, side="left")), k0)
+        i0 = max(int(np.searchsorted(it, ks[kw], side="right")) - 1, 0)
+        ot = np.asarray(problem.odom_stamps_ns, dtype=np.int64)
+        o0 = max(int(np.searchsorted(ot, it[i0], side="right")) - 1, 0)
+        part = gyro_data(
+            it[i0:], problem.imu_yaw_rate[i0:], ks[kw:], ot[o0:], problem.odom_poses[o0:],
+            segment_s=wc.bias_segment_s, command_stamps_ns=problem.command_stamps_ns,
+            command_vw=problem.command_vw, max_gap_s=cfg.ekf.max_gap_s,
+            segment_origin_ns=int(ks[0]),
+        )  # fmt: skip
+        n_e = len(ks) - 1
+        turn, dt = np.zeros(n_e), np.zeros(n_e)
+        turn[kw:], dt[kw:] = part.turn, part.dt
+        blind = None
+        if part.blind is not None:
+            blind = np.zeros(n_e, dtype=bool)
+            blind[kw:] = part.blind
+        whole = np.zeros(part.n_segments, dtype=np.int64)
+        whole[part.segment] = seg[kw:]  # the part's segments in the whole log's numbering
+        priors = [
+            (int(whole[sg]), mean, sigma)
+            for sg, mean, sigma in part.stationary_bias
+            if whole[sg] >= seg[k0]
+        ]
+        return GyroData(turn, dt, seg, len(occupied), priors, steps, blind)
+
     def _gone(self, key: int) -> bool:
         """Is ``key`` a summarised (marginalised) variable?"""
         sym = gtsam.Symbol(key)
@@ -386,7 +441,7 @@ class LiveWindowGraph:
         N, n_old, k0 = len(ks), len(self._key_stamps), self._k0
         dots = self._active_dots(problem.dots)
         edges = self._extend_edges(problem)
-        gyro = gyro_of(problem, config) if values.exists(KEY_G) else None
+        gyro = self.gyro_for(problem) if values.exists(KEY_G) else None
         extend_bias_segments(values, gyro, N)
         poses = np.empty((N, 3))
         poses[:n_old] = self._poses

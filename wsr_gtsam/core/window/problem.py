@@ -293,8 +293,13 @@ def gyro_data(
     still_rate: float = 2e-3,
     min_still_samples: int = 20,
     max_gap_s: float = math.inf,
+    segment_origin_ns: int | None = None,
 ) -> GyroData:
     """Integrate the yaw rate between keyframes; bias from stationary periods.
+
+    Bias segments are ``segment_s`` long from the first keyframe, or from
+    ``segment_origin_ns`` (a later run of keyframes then gets the segments
+    of the whole log, numbered from its first one).
 
     An edge that overlaps a gap of more than ``max_gap_s`` between gyro samples (data
     lost) is *blind*: its turn is taken from the wheel odometry, for the initial
@@ -328,7 +333,8 @@ def gyro_data(
         o_t = np.asarray(odom_stamps_ns, dtype=np.int64)
         o_th = np.unwrap(np.asarray(odom_poses, dtype=float)[:, 2])
         turn = np.where(blind, np.diff(np.interp(ks, o_t, o_th)), turn)
-    raw_seg = np.floor((tk[:-1] - tk[0]) / max(segment_s, 1e-9)).astype(np.int64)
+    t_org = tk[0] if segment_origin_ns is None else (segment_origin_ns - t0) * 1e-9
+    raw_seg = np.floor((tk[:-1] - t_org) / max(segment_s, 1e-9)).astype(np.int64)
     # one bias variable per segment that holds a keyframe edge (dense indices)
     occupied, seg = np.unique(raw_seg, return_inverse=True)
     seg = seg.astype(np.int64)
@@ -357,7 +363,7 @@ def gyro_data(
         if s1 - s0 < min_still_samples:
             continue
         tm = 0.5 * (ti[s0] + ti[s1 - 1])
-        raw = np.floor((tm - tk[0]) / max(segment_s, 1e-9))
+        raw = np.floor((tm - t_org) / max(segment_s, 1e-9))
         sg = int(np.clip(np.searchsorted(occupied, raw, side="right") - 1, 0, n_seg - 1))
         vals = w[s0:s1]
         sigma = max(float(np.std(vals)) / np.sqrt(len(vals)), 1e-5)
