@@ -18,12 +18,16 @@ of the run (which equals ``wsr optimize``) and the truth.
 **B. A long simulated drive** (10 laps of the paper window, ``sim`` preset
 ``paper``, seed 0, ≈ 585 s, ≈ 1300 keyframes; written to a temporary file):
 driven on data time, not at rate 1.0 — the estimator takes the records as
-fast as it can and every 1 s of data the problem is snapshot and refreshed by
+fast as it can and every 1 s of data the problem is snapshot (incrementally,
+``live.snapshot.ProblemSnapshots``, as ``LiveRunner`` takes it) and refreshed by
 both a full (``window_keyframes=0``) and a sliding (150) ``LiveWindowGraph``,
 interleaved, so both see the same problems and the same machine load. Per
 minute of driving: keyframes, variables optimised, latency (snapshot + refresh,
 median / max) of each against the 1 s budget, and the corner gap sliding vs
-full. A refresh over budget at rate 1.0 means the live display falls behind.
+full; then the sliding refresh's last minute against its second (median
+latency, and the refreshing thread's CPU time, which the other processes on a
+shared machine disturb less). A refresh over budget at rate 1.0 means the
+live display falls behind.
 
     .venv/bin/python -m benchmarks.live_window_refresh [--quick]
 
@@ -129,6 +133,7 @@ class Tick:
     snapshot_s: float
     full: LiveWindowEstimate
     slide: LiveWindowEstimate
+    slide_cpu_s: float = 0.0  # this thread's CPU time in snapshot + sliding refresh
 
 
 def make_long_log(path: Path, laps: int) -> Path:
@@ -158,15 +163,17 @@ def long_drive(path: Path, every_s: float = 1.0) -> tuple[list[Tick], LiveWindow
             if data_s < due:
                 continue
             due += every_s
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.thread_time()
             try:
                 problem = snapshots.take()
-                snap = time.perf_counter() - t
+                snap, snap_cpu = time.perf_counter() - t, time.thread_time() - c
                 a = full.update(problem)
+                c = time.thread_time()
                 b = slide.update(problem)
+                cpu = snap_cpu + time.thread_time() - c
             except EstimationError:
                 continue  # no window yet
-            ticks.append(Tick(data_s, len(problem.key_stamps_ns), snap, a, b))
+            ticks.append(Tick(data_s, len(problem.key_stamps_ns), snap, a, b, cpu))
     return ticks, slide
 
 
@@ -210,6 +217,28 @@ def long_table(ticks: list[Tick], bin_s: float = 60.0) -> str:
         f"| {int((lf > 1).sum())} / {int((ls > 1).sum())} | |\n"
     )
     return "".join(out)
+
+
+def flatness(ticks: list[Tick], bin_s: float = 60.0) -> str:
+    """The sliding refresh's last minute against its second: median latency and CPU time."""
+    warm = [t for t in ticks if t.slide.mode == "warm"]
+    last_bin = int(max(t.data_s for t in warm) // bin_s)
+
+    def med(b: int, cpu: bool) -> float:
+        sel = [t for t in warm if int(t.data_s // bin_s) == b]
+        v = [t.slide_cpu_s if cpu else t.snapshot_s + t.slide.solve_s for t in sel]
+        return float(np.median(v)) * 1e3
+
+    wall = (med(1, False), med(last_bin, False))
+    cpu = (med(1, True), med(last_bin, True))
+    lo, hi = bin_s * last_bin, bin_s * (last_bin + 1)
+    return (
+        f"Sliding refresh, last minute ({lo:.0f}–{hi:.0f} s) against the second (60–120 s), "
+        f"medians: latency {wall[1]:.0f} / {wall[0]:.0f} ms = **{wall[1] / wall[0]:.2f}×**; "
+        f"CPU time of the refreshing thread (snapshot + refresh; less sensitive to the other "
+        f"processes on the machine) {cpu[1]:.0f} / {cpu[0]:.0f} ms = "
+        f"**{cpu[1] / cpu[0]:.2f}×**.\n"
+    )
 
 
 def long_summary(ticks: list[Tick], slide: LiveWindowGraph) -> str:
@@ -274,6 +303,8 @@ def main() -> None:
         "solution). Latency = snapshot + refresh, against the 1 s of data between two "
         "refreshes. `variables`: the most optimised by one refresh in the bin.\n\n"
         + long_table(ticks)
+        + "\n"
+        + flatness(ticks)
         + "\n"
         + long_summary(ticks, slide)
     )

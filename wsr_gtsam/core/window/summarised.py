@@ -193,44 +193,49 @@ def union_median(a: FloatArray, b: FloatArray) -> float:
 
 
 def union_mad(a: FloatArray, b: FloatArray, center: float) -> float:
-    """``np.median(|x − center|)`` over two sorted arrays together."""
+    """``np.median(|x − center|)`` over a long sorted ``a`` and a short ``b`` together."""
     n = len(a) + len(b)
+    db = np.sort(np.abs(np.asarray(b, dtype=float) - center))
     if n % 2:
-        return _kth_deviation((a, b), center, n // 2)
-    return 0.5 * (
-        _kth_deviation((a, b), center, n // 2 - 1) + _kth_deviation((a, b), center, n // 2)
-    )
+        return _kth_deviation(a, db, center, n // 2)
+    return 0.5 * (_kth_deviation(a, db, center, n // 2 - 1) + _kth_deviation(a, db, center, n // 2))
 
 
-def _kth_deviation(arrays: tuple[FloatArray, ...], c: float, k: int) -> float:
-    """The k-th smallest |x − c| over sorted arrays: the value range narrowed by counts."""
+def _kth_deviation(a: FloatArray, db: FloatArray, c: float, k: int) -> float:
+    """The k-th smallest (0-based) of |a − c| (``a`` sorted) and ``db`` (sorted) together.
 
-    def count(t: FloatArray) -> FloatArray:
-        return sum(  # type: ignore[return-value]
-            np.searchsorted(a, c + t, side="right") - np.searchsorted(a, c - t, side="left")
-            for a in arrays
+    The value range is narrowed by counting (binary searches in ``a``) until
+    few candidates are left, which are then sorted.
+    """
+
+    def count(t: FloatArray) -> IntArray:
+        return (  # type: ignore[no-any-return]
+            np.searchsorted(a, c + t, side="right")
+            - np.searchsorted(a, c - t, side="left")
+            + np.searchsorted(db, t, side="right")
         )
 
-    lo = 0.0
-    if count(np.array([lo]))[0] >= k + 1:
-        return 0.0
-    hi = max(max(abs(float(a[0]) - c), abs(float(a[-1]) - c)) for a in arrays if len(a))
-    hi = 2.0 * hi + 1e-300  # beyond the largest, whatever the rounding of c ± t
-    for _ in range(64):
-        inside = []
-        for a in arrays:
-            r0, r1 = np.searchsorted(a, [c + lo, c + hi], side="right")
-            l0, l1 = np.searchsorted(a, [c - hi, c - lo], side="left")
-            inside.append((r0, r1, l0, l1))
-        n_in = sum(r1 - r0 + l1 - l0 for r0, r1, l0, l1 in inside)
-        if n_in <= 64 or hi - lo <= 1e-15 * max(hi, 1e-300):
-            break
-        ts = np.linspace(lo, hi, 33)[1:]
-        i = int(np.argmax(count(ts) >= k + 1))
-        lo, hi = (float(ts[i - 1]) if i > 0 else lo), float(ts[i])
-    devs = np.concatenate(
-        [a[r0:r1] - c for a, (r0, r1, _, _) in zip(arrays, inside, strict=True)]
-        + [c - a[l0:l1] for a, (_, _, l0, l1) in zip(arrays, inside, strict=True)]
+    top = max(
+        abs(float(a[0]) - c) if len(a) else 0.0,
+        abs(float(a[-1]) - c) if len(a) else 0.0,
+        float(db[-1]) if len(db) else 0.0,
     )
-    below = int(count(np.array([lo]))[0])
-    return float(np.sort(devs)[k - below])
+    lo, hi = 0.0, 2.0 * top + 1e-300  # hi beyond the largest, whatever the rounding of c ± t
+    n_lo, n_hi = count(np.array([lo, hi]))
+    if n_lo >= k + 1:
+        return 0.0
+    for _ in range(64):
+        if n_hi - n_lo <= 256 or hi - lo <= 1e-15 * hi:
+            break
+        ts = np.linspace(lo, hi, 66)[1:-1]
+        cnt = count(ts)
+        i = int(np.searchsorted(cnt, k + 1, side="left"))  # first with count ≥ k+1
+        if i > 0:
+            lo, n_lo = float(ts[i - 1]), int(cnt[i - 1])
+        if i < len(ts):
+            hi, n_hi = float(ts[i]), int(cnt[i])
+    r0, r1 = np.searchsorted(a, [c + lo, c + hi], side="right")
+    l0, l1 = np.searchsorted(a, [c - hi, c - lo], side="left")
+    b0, b1 = np.searchsorted(db, [lo, hi], side="right")
+    devs = np.concatenate([a[r0:r1] - c, c - a[l0:l1], db[b0:b1]])
+    return float(np.sort(devs)[k - int(n_lo)])
