@@ -32,6 +32,14 @@ from that linearisation point, the next refresh optimises everything and
 re-summarises. A late factor on a summarised variable (a loop whose start is
 summarised) becomes a prior on its active end through the held start pose;
 one on summarised variables only is left out and counted (``n_dropped``).
+
+With a summary, a refresh costs the same however long the drive: it reads
+the problem's dots only from the first one of an active keyframe on (those
+before are frozen in ``summarised.SummarisedDots`` when their keyframes leave:
+placement, edge, and what the active dots' σ and the residual RMS need of
+them), the gyro samples of the active part (``gyro_for``), and keeps the held
+poses in an array, not in the ``Values``. Only the returned estimate (every
+keyframe and dot) is copied whole.
 Timings: ``benchmarks/results/live_window_refresh.md``.
 """
 
@@ -41,6 +49,7 @@ import dataclasses
 import logging
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import gtsam
 import numpy as np
@@ -693,20 +702,13 @@ def _tail(dots: AnchoredDots, d0: int) -> AnchoredDots:
     """The dots from index ``d0`` on, as views (no copy)."""
     if d0 == 0:
         return dots
+
+    def cut(a: Any) -> Any:
+        return None if a is None else a[d0:]
+
     return AnchoredDots(
-        *(None if a is None else a[d0:] for a in _fields(dots))  # type: ignore[arg-type]
-    )
-
-
-def _head(dots: AnchoredDots, n: int) -> AnchoredDots:
-    """The first ``n`` dots, as views (no copy)."""
-    return AnchoredDots(*(None if a is None else a[:n] for a in _fields(dots)))  # type: ignore[arg-type]
-
-
-def _fields(dots: AnchoredDots) -> tuple[FloatArray | IntArray | None, ...]:
-    return (
-        dots.key, dots.offset, dots.origin, dots.side, dots.stamps_ns, dots.lateral,
-        dots.drop, dots.sigma, dots.bias,
+        dots.key[d0:], dots.offset[d0:], dots.origin[d0:], dots.side[d0:], dots.stamps_ns[d0:],
+        cut(dots.lateral), cut(dots.drop), cut(dots.sigma), cut(dots.bias),
     )  # fmt: skip
 
 
