@@ -251,6 +251,20 @@ def test_the_frozen_dots_statistics_equal_a_recomputation_over_all_dots() -> Non
         dots.range_m, dots.sigma, dots.bias, edge, wc.dot_sigma_m, wc.dot_sigma_per_m, r
     )[n_old:]
     np.testing.assert_allclose(got, ref, rtol=1e-12)
+    # frozen against edge lines that then move 2 mm outward: the kept residuals follow
+    lines0 = (np.array([0.0, 1.6, 3.1, -1.5]), np.array([1.0, 1.0, 1.0, 1.0]))
+    a0, d0 = lines0
+    e0 = np.clip(edge[:n_old], 0, None)
+    r0 = xy[:n_old, 0] * np.cos(a0[e0]) + xy[:n_old, 1] * np.sin(a0[e0]) - d0[e0]
+    moved = SummarisedDots()
+    moved.add_statistics(xy[:n_old], edge[:n_old], r0, head.bias, inlier[:n_old], 4, lines0)
+    lines1 = (a0, d0 + 2e-3)
+    got1 = moved.sigmas(tail, cfg, edge[n_old:], r[n_old:], lines1)
+    r_all = np.concatenate([np.where(edge[:n_old] >= 0, r0 - 2e-3, np.nan), r[n_old:]])
+    ref1 = graph_dot_sigma(
+        dots.range_m, dots.sigma, dots.bias, edge, wc.dot_sigma_m, wc.dot_sigma_per_m, r_all
+    )[n_old:]
+    np.testing.assert_allclose(got1, ref1, rtol=1e-9)
     # the pinning did act (σ below the unpinned bound on some dots)
     unpinned = graph_dot_sigma(
         dots.range_m, dots.sigma, dots.bias, edge, wc.dot_sigma_m, wc.dot_sigma_per_m

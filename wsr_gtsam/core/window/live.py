@@ -466,7 +466,7 @@ class LiveWindowGraph:
         old = dots.key < n_old
         edge_of = np.where(old & ~(np.abs(np.nan_to_num(r, nan=np.inf)) <= wc.gate_m), -1, edge_of)
         active = dots.key >= k0
-        sigma = self._sigmas(dots, active, edge_of, r)
+        sigma = self._sigmas(dots, active, edge_of, r, model.lines(values))
         weights = irls_weights(r, edge_of >= 0, sigma, config)
         # only the dots of active keyframes enter the graph; the others are in the summary
         weights = np.where(active, weights, 0.0)
@@ -498,11 +498,17 @@ class LiveWindowGraph:
         return _tail(dots, d0)
 
     def _sigmas(
-        self, dots: AnchoredDots, active: BoolArray, edge_of: IntArray, r: FloatArray
+        self,
+        dots: AnchoredDots,
+        active: BoolArray,
+        edge_of: IntArray,
+        r: FloatArray,
+        lines: tuple[FloatArray, FloatArray],
     ) -> FloatArray:
         """σ of the ``active`` dots, the frozen ones in their profile-bias groups (``dot_sigmas``).
 
         The others (summarised, counted among the frozen) get their own σ only.
+        ``lines``: the edge lines (α, d) ``r`` is measured to.
         """
         if self._old.n_summarised == 0:
             return dot_sigmas(dots, self.config, edge_of, r)
@@ -512,7 +518,7 @@ class LiveWindowGraph:
         )
         if np.any(active):
             sub = dots.select(active)
-            sigma[active] = self._old.sigmas(sub, self.config, edge_of[active], r[active])
+            sigma[active] = self._old.sigmas(sub, self.config, edge_of[active], r[active], lines)
         return sigma
 
     def _warm(self, problem: WindowProblem, t0: float) -> LiveWindowEstimate:
@@ -628,10 +634,11 @@ class LiveWindowGraph:
             corners = self._model.corners(values)
             edge, r = associate(xy_l, orig, corners, max(wc.initial_gate_m, wc.gate_m))
             edge = np.where(np.abs(np.nan_to_num(r, nan=np.inf)) <= wc.gate_m, edge, -1)
-            sigma = self._sigmas(sub, np.ones(len(sub), dtype=bool), edge, r)
+            lines = self._model.lines(values)
+            sigma = self._sigmas(sub, np.ones(len(sub), dtype=bool), edge, r, lines)
             weights = irls_weights(r, edge >= 0, sigma, self.config)
             bias = sub.bias if wc.profile_bias else None
-            self._old.add_statistics(xy_l, edge, r, bias, weights > 0.5, self._model.n_edges)
+            self._old.add_statistics(xy_l, edge, r, bias, weights > 0.5, self._model.n_edges, lines)
             edge_out[leave] = edge
         later = np.flatnonzero(dots.key >= k1)
         cut = int(later[0]) if len(later) else len(dots)

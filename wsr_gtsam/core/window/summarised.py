@@ -44,6 +44,11 @@ class SummarisedDots:
         self.edge = Rows((), np.int64)  # −1: not associated
         self.groups: dict[tuple[int, float], FloatArray] = {}  # (edge, sign) → sorted residuals
         self.refs: dict[int, FloatArray] = {}  # edge → sorted residuals of unbiased dots
+        # the edge lines (α, d) the kept residuals are measured to (those of the first
+        # freeze), and per edge the mean of the frozen dots on it: at a later window
+        # the residuals move by how far that line moved at that point (module doc)
+        self._lines: tuple[FloatArray, FloatArray] | None = None
+        self._at = np.zeros((0, 3))  # per edge: n, Σx, Σy of the grouped dots
         self._origin: FloatArray | None = None  # the sums' reference point (odom, m)
         self._sums = np.zeros((0, 6))  # per edge: n, Σx, Σy, Σx², Σxy, Σy² of the inliers
 
@@ -65,14 +70,33 @@ class SummarisedDots:
         bias: FloatArray | None,
         inlier: BoolArray,
         n_edges: int,
+        lines: tuple[FloatArray, FloatArray] | None = None,
     ) -> None:
         """Count dots of newly summarised keyframes in the statistics.
 
         ``xy``: placed (odom, m), ``edge``: associated (−1: none), ``residual``:
         signed distance to it (m), ``bias``: profile-bias bounds (m; None: not
-        used), ``inlier``: counted in the residual RMS.
+        used), ``inlier``: counted in the residual RMS. ``lines``: the edge lines
+        (α rad, d m) the residuals were measured to; the kept ones are then
+        measured to the first freeze's lines, and ``sigmas`` moves them to its
+        own (None: taken as they are).
         """
         self._n += len(xy)
+        if lines is not None:
+            if self._lines is None:
+                self._lines = (np.array(lines[0], dtype=float), np.array(lines[1], dtype=float))
+            a0, d0 = self._lines
+            e = np.clip(edge, 0, None)
+            residual = np.where(
+                edge >= 0, xy[:, 0] * np.cos(a0[e]) + xy[:, 1] * np.sin(a0[e]) - d0[e], np.nan
+            )
+        if len(self._at) < n_edges:
+            self._at = np.vstack([self._at, np.zeros((n_edges - len(self._at), 3))])
+        on_edge = edge >= 0
+        for c, v in enumerate((np.ones(int(on_edge.sum())), xy[on_edge, 0], xy[on_edge, 1])):
+            self._at[:, c] += np.bincount(edge[on_edge], weights=v, minlength=n_edges)[
+                : len(self._at)
+            ]
         if bias is not None:
             b = np.asarray(bias, dtype=float)
             sign = np.sign(b)
@@ -99,15 +123,36 @@ class SummarisedDots:
         for c, v in enumerate((np.ones(len(e)), x, y, x * x, x * y, y * y)):
             self._sums[:, c] += np.bincount(e, weights=v, minlength=n_edges)[: len(self._sums)]
 
+    def shift(self, lines: tuple[FloatArray, FloatArray] | None) -> FloatArray:
+        """Per edge: how far the kept residuals move to ``lines`` (m; first order, module doc)."""
+        m = len(self._at)
+        if lines is None or self._lines is None or m == 0:
+            return np.zeros(m)
+        a0, d0 = self._lines
+        a1, d1 = np.asarray(lines[0], dtype=float)[:m], np.asarray(lines[1], dtype=float)[:m]
+        n = np.maximum(self._at[:, 0], 1.0)
+        x, y = self._at[:, 1] / n, self._at[:, 2] / n
+        return np.asarray(
+            x * (np.cos(a1) - np.cos(a0[:m])) + y * (np.sin(a1) - np.sin(a0[:m])) - (d1 - d0[:m]),
+            dtype=float,
+        )
+
     def sigmas(
-        self, dots: AnchoredDots, config: Config, edge_of: IntArray, residual: FloatArray
+        self,
+        dots: AnchoredDots,
+        config: Config,
+        edge_of: IntArray,
+        residual: FloatArray,
+        lines: tuple[FloatArray, FloatArray] | None = None,
     ) -> FloatArray:
         """``assemble.dot_sigmas`` of the active ``dots`` with the frozen ones in their groups.
 
         Equals ``graph_dot_sigma`` over the frozen and the active dots together
-        (the frozen at their frozen association and residuals), read from the
-        active dots and the kept sorted residuals only.
+        (the frozen at their frozen association, their residuals moved to the
+        current edge ``lines`` when given), read from the active dots and the
+        kept sorted residuals only.
         """
+        shift = self.shift(lines)
         wc = config.window
         base = graph_dot_sigma(
             dots.range_m, dots.sigma, None, None, wc.dot_sigma_m, wc.dot_sigma_per_m
@@ -123,6 +168,7 @@ class SummarisedDots:
         n = np.ones(len(b))
         b = b.copy()
         for j in np.unique(e[(e >= 0) & (b > 0.0)]):
+            sj = float(shift[j]) if j < len(shift) else 0.0
             ref_old = self.refs.get(int(j), _EMPTY)
             ref_new = np.sort(r[(e == j) & (b == 0.0)])
             n_ref = len(ref_old) + len(ref_new)
@@ -136,12 +182,15 @@ class SummarisedDots:
                 n[grp] = n_g
                 if n_g < _MIN_PIN_DOTS or n_ref < _MIN_PIN_DOTS:
                     continue
+                # the kept residuals move by sj: the statistics of (old + sj) ∪ new
+                # are those of old ∪ (new − sj), moved by sj (the MAD not at all)
                 if ref_stats is None:
-                    mr = union_median(ref_old, ref_new)
-                    ref_stats = (mr, union_mad(ref_old, ref_new, mr))
-                rg = np.sort(r[grp])
+                    rn = ref_new - sj
+                    mr = union_median(ref_old, rn)
+                    ref_stats = (mr + sj, union_mad(ref_old, rn, mr))
+                rg = np.sort(r[grp]) - sj
                 mg = union_median(g_old, rg)
-                m = mg - ref_stats[0]
+                m = mg + sj - ref_stats[0]
                 s = 1.4826 * math.hypot(
                     union_mad(g_old, rg, mg) / math.sqrt(n_g), ref_stats[1] / math.sqrt(n_ref)
                 )
