@@ -138,11 +138,12 @@ def _aligned_rms(est: np.ndarray, truth: np.ndarray) -> float:
 
 @pytest.mark.slow
 def test_hidden_near_face_world_gets_its_initial_window() -> None:
-    """World 79 as drawn: a 128 mm laser sees the near face past the robot's body at no
-    standoff, room walls and two boxes share the band with the far faces; the dots alone
-    give no outline, the rectangle around the path is the frame within a few mm."""
+    """World 79 on the paper robot's uncut body: its 128 mm laser sees the near face past
+    the body at no standoff, room walls and two boxes share the band with the far faces;
+    the dots alone give no outline, the rectangle around the path is the frame within a
+    few mm."""
     world = draw_world(79)
-    sim = simulate(world.sim_config(), seed=world.seed)
+    sim = simulate(world.sim_config(clear_view=False), seed=world.seed)
     config = default_config()
     est, tracker, _ = run_records(sim.records, config, sim.mount)
     problem = problem_of_run(est, tracker)

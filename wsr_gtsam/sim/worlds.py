@@ -23,7 +23,7 @@ import numpy as np
 from wsr_gtsam.errors import ConfigError
 from wsr_gtsam.records import Mount
 from wsr_gtsam.sim.presets import PAPER
-from wsr_gtsam.sim.robot import RobotGeometry
+from wsr_gtsam.sim.robot import Box, RobotGeometry
 from wsr_gtsam.sim.scene import AxisBox, FrameProfile
 from wsr_gtsam.sim.simulate import SimConfig
 from wsr_gtsam.types import FloatArray
@@ -122,15 +122,32 @@ class WorldParams:
         d["format"] = WORLD_FORMAT
         return d
 
-    def robot(self) -> RobotGeometry:
-        """The paper robot, its board stack cut below a low scanner (the body must not hide it)."""
-        base = RobotGeometry()
-        (lo0, hi0), (lo1, hi1) = base.body_boxes
-        top = min(hi1[2], self.laser_height_m - 0.01)
-        return dataclasses.replace(base, body_boxes=((lo0, hi0), (lo1, (hi1[0], hi1[1], top))))
+    def robot(self, *, clear_view: bool = True) -> RobotGeometry:
+        """The paper robot with its body kept out of the scanner's view of the near frame.
 
-    def sim_config(self) -> SimConfig:
-        """The simulator configuration of this world."""
+        A robot built to scan the frame beside it is built so that its own body
+        does not hide that frame: every body box is cut below the ray from the
+        laser (``laser_height_m`` above base_link, which sits on the glass) to the
+        foot of the near face at ``follow_distance_m``, less 5 mm for the bracket's
+        tilt. ``clear_view=False`` keeps the paper's board stack and chassis
+        heights (cut only 10 mm below the laser): from a low laser they hide the
+        near face, a robot whose scanner sees only the far side.
+        """
+        base = RobotGeometry()
+        h, d = self.laser_height_m, self.follow_distance_m
+        boxes: list[Box] = []
+        for lo, hi in base.body_boxes:
+            if clear_view:
+                edge = max(abs(lo[1]), abs(hi[1]))
+                top = min(hi[2], h * (1.0 - edge / d) - 0.005, h - 0.01)
+            else:
+                top = min(hi[2], h - 0.01)
+            if top > lo[2]:
+                boxes.append((lo, (hi[0], hi[1], top)))
+        return dataclasses.replace(base, body_boxes=tuple(boxes))
+
+    def sim_config(self, *, clear_view: bool = True) -> SimConfig:
+        """The simulator configuration of this world (``clear_view``: see :meth:`robot`)."""
         noise = dataclasses.replace(
             PAPER,
             angle_jitter_rad=self.angle_jitter_rad,
@@ -153,7 +170,7 @@ class WorldParams:
             scan_hz=self.scan_hz,
             scan_resolution_deg=self.scan_step_deg,
             mount=Mount(translation=(0.0, 0.0, self.laser_height_m)),
-            robot=self.robot(),
+            robot=self.robot(clear_view=clear_view),
             clutter_boxes=self.clutter_boxes,
             truth_extra=(
                 ("world", "random"),
