@@ -51,14 +51,25 @@ CORNER_BOUND_M = 0.005
 CHI2_2_3SIGMA = 11.829  # χ²₂ quantile at 0.9973 = −2 ln(1 − 0.9973)
 
 
-def run_world(seed: int) -> dict[str, Any]:
-    """World ``seed`` of the family through the ``default`` estimator (``evaluate_world``)."""
+def run_world(
+    seed: int, config_path: Path | None = None, clear_view: bool = True
+) -> dict[str, Any]:
+    """World ``seed`` of the family through the estimator (``evaluate_world``).
+
+    ``config_path``: a TOML file over the ``default`` preset (as ``wsr optimize
+    --config``); ``clear_view=False``: the paper robot's uncut body, which hides the
+    near frame from a low laser (``WorldParams.robot``).
+    """
+    from wsr_gtsam.config import default_config, load_config
     from wsr_gtsam.sim.worlds import draw_world
 
-    return evaluate_world(draw_world(seed))
+    config = load_config(config_path, default_config()) if config_path is not None else None
+    return evaluate_world(draw_world(seed), config, clear_view=clear_view)
 
 
-def evaluate_world(world: WorldParams, config: Config | None = None) -> dict[str, Any]:
+def evaluate_world(
+    world: WorldParams, config: Config | None = None, *, clear_view: bool = True
+) -> dict[str, Any]:
     """One world through the estimator: errors, σ and z of sides, corners, heading.
 
     ``config`` defaults to the ``default`` preset. The simulation's seed is the world's own.
@@ -73,7 +84,7 @@ def evaluate_world(world: WorldParams, config: Config | None = None) -> dict[str
     seed = world.seed
     out: dict[str, Any] = {"seed": seed, "params": world.as_dict(), "error": ""}
     t0 = time.perf_counter()
-    sim = simulate(world.sim_config(), seed=seed)
+    sim = simulate(world.sim_config(clear_view=clear_view), seed=seed)
     out["duration_s"] = sim.duration_s
     out["sim_s"] = time.perf_counter() - t0
     truth = np.array(sim.truth.corners, dtype=float)
@@ -389,6 +400,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument(
         "--from-json", type=Path, default=None, help="re-render the markdown of a run's JSON"
     )
+    ap.add_argument("--config", type=Path, default=None, help="a TOML file over the default preset")
+    ap.add_argument(
+        "--uncut-body",
+        action="store_true",
+        help="the paper robot's uncut body (hides the near frame from a low laser)",
+    )
     a = ap.parse_args(argv)
     if a.worlds < 1 or a.jobs < 1 or a.first_seed < 0:
         ap.error("--worlds and --jobs must be ≥ 1, --first-seed ≥ 0")
@@ -398,7 +415,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     t0 = time.perf_counter()
     rows: list[dict[str, Any]] = []
     with ProcessPoolExecutor(max_workers=a.jobs) as pool:
-        for r in pool.map(run_world, seeds):
+        n = len(seeds)
+        for r in pool.map(run_world, seeds, [a.config] * n, [not a.uncut_body] * n):
             rows.append(r)
             if r["error"]:
                 msg = r["error"][:100]
@@ -417,6 +435,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     cmd = (
         f"python -m benchmarks.robustness --worlds {a.worlds} --first-seed {a.first_seed} "
         f"--jobs {a.jobs}"
+        + (f" --config {a.config}" if a.config is not None else "")
+        + (" --uncut-body" if a.uncut_body else "")
     )
     text += f"\nCommand: `{cmd}`.\n"
     print(text)
