@@ -31,6 +31,8 @@ from wsr_gtsam.types import FloatArray
 
 log = logging.getLogger(__name__)
 
+_NEVER = 1 << 30  # an iSAM2 relinearizeSkip that no update count reaches
+
 
 @dataclass(frozen=True)
 class Solution:
@@ -70,10 +72,12 @@ class IncrementalSolver:
         max_deferred: int = 500,
         qr: bool = False,
     ) -> None:
-        """``relinearize_threshold``/``relinearize_skip`` as GTSAM's defaults (0.1, every
-        10th update checks for relinearization): with the leaf chain held back, updates
-        come at loops, so a check at every one (``skip = 1``) relinearizes mostly what
-        hardly moved; ``benchmarks/isam2_city.py`` measures both.
+        """``relinearize_threshold``/``relinearize_skip`` as GTSAM's defaults (0.1, a
+        check for relinearization every 10th time), with the skip counted in keyframes
+        as well as updates: plain iSAM2 fed one keyframe per update checks every 10
+        keyframes, and so does this one, although with the leaf chain held back one
+        update can bring many. ``benchmarks/isam2_city.py`` measures both against
+        plain iSAM2 and a check at every update (``skip = 1``).
 
         ``qr``: QR rather than Cholesky elimination, for the ``paper`` preset
         (``adjust.isam2_qr``). Its eq. 19 Σ is floored at ``adjust.eigen_floor``
@@ -85,6 +89,8 @@ class IncrementalSolver:
         with QR from every factor so far and carries on (``n_fallbacks``)."""
         if max_deferred < 0:
             raise EstimationError(f"IncrementalSolver: max_deferred {max_deferred} < 0")
+        if relinearize_skip < 1:
+            raise EstimationError(f"IncrementalSolver: relinearize_skip {relinearize_skip} < 1")
         self._threshold = relinearize_threshold
         self._skip = relinearize_skip
         self.qr = qr
@@ -104,11 +110,15 @@ class IncrementalSolver:
         self.n_isam_updates = 0  # of which reached iSAM2
         self.n_fallbacks = 0  # Cholesky failures answered by a rebuild with QR
         self._seen = 0  # held-back keyframes at the last update()
+        self._n_at_check = 0  # keyframes in iSAM2 at its last relinearization check
+        self._updates_at_check = 0  # n_isam_updates then
 
     def _params(self) -> gtsam.ISAM2Params:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(self._threshold)
-        params.relinearizeSkip = self._skip
+        # the solver decides when to check (``_check_due``): iSAM2's own count is of
+        # updates, and with the leaf chain held back an update may bring many keyframes
+        params.relinearizeSkip = _NEVER
         if self.qr:
             params.factorization = gtsam.ISAM2Params.Factorization.QR
         return params
@@ -189,14 +199,35 @@ class IncrementalSolver:
         self._values.insert(values)
 
     def _hand_over_chain(self) -> None:
-        """Move the held-back chain into the iSAM2 queue, guesses at its exact MAP."""
+        """Move the held-back chain into the iSAM2 queue, each guess the anchor's value
+        composed with the chain's measurements (zero between residual: the chain still
+        adds no information to the rest).
+
+        The anchor's value is its estimate when the coming update checks for
+        relinearization, and its linearization point otherwise. Reading the estimate
+        makes iSAM2 back-substitute every pending delta (``ISAM2::getDelta``); an update
+        that checks does so anyway, so the read is free there, and between checks
+        iSAM2 carries the anchor's pending delta over to the chain in the same update
+        (exact to first order, the rest at the next check, as for any new variable).
+        """
         if not self._chain_factors:
             return
-        a = self._isam.calculateEstimatePose2(X(self._anchor))
+        if self._check_due():
+            a = self._isam.calculateEstimatePose2(X(self._anchor))
+        else:
+            a = self._isam.getLinearizationPoint().atPose2(X(self._anchor))
         for i, (f, r) in enumerate(zip(self._chain_factors, self._chain_rel, strict=True)):
             self._factors.add(f)
             self._values.insert(X(self._anchor + 1 + i), a.compose(r))
         self._chain_factors, self._chain_rel = [], []
+
+    def _check_due(self) -> bool:
+        """Whether the next iSAM2 update checks for relinearization: once ``skip``
+        keyframes or ``skip`` updates have reached iSAM2 since the last check."""
+        return (
+            self.n - self._n_at_check >= self._skip
+            or self.n_isam_updates - self._updates_at_check >= self._skip
+        )
 
     def update(self, iterations: int = 1, force_relinearize: bool = False) -> None:
         """Hand the queued factors to iSAM2 (a held-back leaf chain stays held unless
@@ -222,18 +253,19 @@ class IncrementalSolver:
         self._all_values.insert(values)
         self._factors = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
-        self._guarded(lambda: self._isam.update(factors, values))
+        check = gtsam.ISAM2UpdateParams()
+        check.force_relinearize = self._check_due() or self.n_isam_updates == 0
+        if check.force_relinearize:
+            self._n_at_check, self._updates_at_check = self.n, self.n_isam_updates
+        self._guarded(lambda: self._isam.update(factors, values, check))
         self.n_isam_updates += 1
         self._anchor = self.n - 1
         self._seen = 0
 
         def again() -> None:
-            if force_relinearize:
-                p = gtsam.ISAM2UpdateParams()
-                p.force_relinearize = True
-                self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), p)
-            else:
-                self._isam.update()
+            p = gtsam.ISAM2UpdateParams()
+            p.force_relinearize = True
+            self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), p)
 
         for _ in range(iterations - 1):
             self._guarded(again)
@@ -253,7 +285,9 @@ class IncrementalSolver:
             self.n_fallbacks += 1
             self._isam = gtsam.ISAM2(self._params())
             self._isam.update(self._all_factors, self._all_values)
-            self._isam.update()  # relinearize past the initial guesses
+            again = gtsam.ISAM2UpdateParams()
+            again.force_relinearize = True  # relinearize past the initial guesses
+            self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), again)
 
     def pose(self, k: int) -> FloatArray:
         """Current estimate of keyframe k (cheap: one back-substitution path; a held-back
