@@ -33,6 +33,7 @@ from wsr_gtsam.io.log import LogReader, LogSummary
 from wsr_gtsam.io.results import PlacedDots, ResultPaths, write_result_folder
 from wsr_gtsam.records import Mount, Record, TruePose, WindowTruth
 from wsr_gtsam.types import FloatArray, IntArray
+from wsr_gtsam.viz.background import ReportProcess
 
 log = logging.getLogger(__name__)
 
@@ -315,13 +316,19 @@ def optimize_log(
     is told the name of each step as it starts. Raises ``WsrError``
     subclasses only, each naming the log (content errors are prefixed with its path).
     """
+    # report.png is drawn by a process started now (matplotlib loads while the log is
+    # read), in parallel with the other result files
+    renderer = ReportProcess() if out_dir is not None and report else None
     try:
         return _optimize_log(
             path, config, solver=solver, out_dir=out_dir, rrd=rrd, report=report,
-            progress=progress, stage=stage,
+            progress=progress, stage=stage, renderer=renderer,
         )  # fmt: skip
     except WsrError as e:
         raise with_source(e, path) from None
+    finally:
+        if renderer is not None:
+            renderer.close()
 
 
 def with_source(e: WsrError, path: str | Path) -> WsrError:
@@ -361,6 +368,7 @@ def _optimize_log(
     report: bool,
     progress: Progress | None,
     stage: Stage | None,
+    renderer: ReportProcess | None = None,
 ) -> RunResult:
     step = stage or (lambda name: None)
     timings: dict[str, float] = {}
@@ -400,7 +408,7 @@ def _optimize_log(
     if out_dir is not None:
         t = time.perf_counter()
         step("writing")
-        write_outputs(result, out_dir, rrd=rrd, report=report)
+        write_outputs(result, out_dir, rrd=rrd, report=report, renderer=renderer)
         timings["write"] = time.perf_counter() - t
     elif rrd is not None:
         write_rrd(result, rrd)
@@ -516,18 +524,45 @@ def write_report(result: RunResult, path: str | Path) -> Path:
 
 
 def write_outputs(
-    result: RunResult, out_dir: str | Path, *, rrd: str | Path | None = None, report: bool = True
+    result: RunResult,
+    out_dir: str | Path,
+    *,
+    rrd: str | Path | None = None,
+    report: bool = True,
+    renderer: ReportProcess | None = None,
 ) -> ResultPaths:
-    """Write the result folder (docs/design.md, Outputs), and the ``.rrd`` when asked."""
+    """Write the result folder (docs/design.md, Outputs), and the ``.rrd`` when asked.
+
+    With a ``renderer``, ``report.png`` is drawn by its process while the other files
+    are written; without one, here after them."""
     extra: dict[str, Callable[[Path], object]] = {}
-    if report:
+    pending = None
+    if report and renderer is not None:
+        pending = renderer.start(result.estimate, **_report_args(result))
+        extra["report.png"] = pending.finish
+    elif report:
         extra["report.png"] = lambda p: write_report(result, p)
+    try:
+        paths = _write_folder(result, out_dir, extra)
+    except BaseException:
+        if pending is not None:
+            pending.discard()
+        raise
+    result.paths = paths
+    if rrd is not None:
+        write_rrd(result, rrd)
+    return paths
+
+
+def _write_folder(
+    result: RunResult, out_dir: str | Path, extra: Mapping[str, Callable[[Path], object]]
+) -> ResultPaths:
     dots = {
         name: PlacedDots.from_anchored(s.dots.dots, s.dots.xy)
         for name, s in result.stages.items()
         if s.dots is not None
     }
-    paths = write_result_folder(
+    return write_result_folder(
         out_dir,
         estimate=result.estimate,
         dots_by_stage=dots,
@@ -540,7 +575,3 @@ def write_outputs(
         calibration=result.calibration(),
         extra=extra,
     )
-    result.paths = paths
-    if rrd is not None:
-        write_rrd(result, rrd)
-    return paths

@@ -46,6 +46,9 @@ PNG_COMPRESSION = 3  # zlib level: a fraction of the default's time for a slight
 MAX_PLOTTED_DOTS = 4000  # per stage and panel: enough to see the frame, cheap to draw
 REASON_WIDTH = 40  # characters per line of a stage's "no window" reason under its title
 REASON_LINES = 3
+# titles at the top edge, where matplotlib would put them: a given height spares it the
+# search for decorations above each panel (a bounding box of the whole axes per draw)
+TITLE_Y = 1.0
 LOOP_COLOR = "#9467bd"
 WINDOW_COLOR = "#ff7f0e"
 
@@ -142,7 +145,9 @@ def _residual_panel(
     assert isinstance(ax, Axes)
     ref = shapes.get("optimized")
     ax.set_title(
-        "(d) distance to the optimised window\n(+ outside the frame's inner edge)", fontsize=9
+        "(d) distance to the optimised window\n(+ outside the frame's inner edge)",
+        fontsize=9,
+        y=TITLE_Y,
     )
     ax.set_xlabel("along the outline from corner 0 (m)")
     ax.set_ylabel("distance (mm)")
@@ -252,7 +257,7 @@ def build_report(
         ax.set_xlim(lo[0] - pad, hi[0] + pad)
         ax.set_ylim(lo[1] - pad, hi[1] + pad)
         ax.set_aspect("equal", adjustable="box")
-        ax.set_title(f"{PANEL_TITLES[stage]}\n{_shape_text(shape)}", fontsize=9)
+        ax.set_title(f"{PANEL_TITLES[stage]}\n{_shape_text(shape)}", fontsize=9, y=TITLE_Y)
         ax.set_xlabel("x (m)")
         if col == 0:
             ax.set_ylabel("y (m)")
@@ -292,7 +297,7 @@ def build_report(
                 ls=":",
                 label="truth",
             )
-        ax.set_title(ttl, fontsize=10)
+        ax.set_title(ttl, fontsize=10, y=TITLE_Y)
         ax.set_xlabel("time (s)")
         ax.set_ylabel(ylabel)
         ax.grid(True, lw=0.3)

@@ -1,0 +1,225 @@
+"""``report.png`` drawn in a separate process, so that it costs the run little wall time.
+
+The process is started when a run begins: it imports matplotlib and draws a small
+warm-up figure (fonts loaded, caches filled) on another core while the log is read
+and solved. When the result is ready, ``start`` hands it the figure's data (plain
+arrays; no GTSAM, SciPy or fitted-shape classes to import there) and it draws
+``report.png`` into a private folder while the caller writes the other result files;
+``Pending.finish`` waits for it and moves the file into place. The image is the one
+``viz.report.render_report`` draws in this process. If the process cannot be started
+or dies, the report is drawn here instead (same image, logged).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import pickle
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from wsr_gtsam.core.metrics import WindowShapeLike
+from wsr_gtsam.errors import ResultError, WsrError
+from wsr_gtsam.types import FloatArray
+
+log = logging.getLogger(__name__)
+
+REPORT_NAME = "report.png"
+
+
+@dataclass(frozen=True)
+class ShapeSummary:
+    """What the report reads of a fitted window (odom frame, m, rad), as plain arrays."""
+
+    kind: str
+    corners: FloatArray
+    sides_m: FloatArray
+    center: FloatArray
+    heading_rad: float
+    rms_m: float
+
+
+def _plain_shape(shape: WindowShapeLike | str | None) -> ShapeSummary | str | None:
+    """A fitted window as a ``ShapeSummary``; reasons (str) and None as they are."""
+    if shape is None or isinstance(shape, str):
+        return shape
+    return ShapeSummary(
+        kind=str(shape.kind),
+        corners=np.asarray(shape.corners, dtype=float),
+        sides_m=np.asarray(shape.sides_m, dtype=float),
+        center=np.asarray(shape.center, dtype=float),
+        heading_rad=float(shape.heading_rad),
+        rms_m=float(shape.rms_m),
+    )
+
+
+def _warm_up() -> None:
+    """Import the report's modules and draw a tiny figure with text (fonts, caches)."""
+    import io
+
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    import wsr_gtsam.viz.report  # noqa: F401 (the import is the point)
+
+    fig = Figure(figsize=(1.0, 1.0), dpi=50)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    ax.plot([0.0, 1.0], [0.0, 1.0], label="x")
+    ax.set_title("θ (rad)", fontsize=9)
+    ax.legend(fontsize=7)
+    fig.savefig(io.BytesIO(), format="png")
+
+
+def _render(path: str, args: dict[str, Any]) -> str:
+    from wsr_gtsam.viz.report import render_report
+
+    return str(render_report(path, **args))
+
+
+class Pending:
+    """One report being drawn into a private folder; ``finish`` puts it at its path."""
+
+    def __init__(
+        self, proc: subprocess.Popen[bytes] | None, folder: Path, args: dict[str, Any]
+    ) -> None:
+        self._folder = folder
+        self._args = args
+        self._reply: tuple[bytes, bytes] | None = None
+        self._thread: threading.Thread | None = None
+        if proc is not None:
+            request = pickle.dumps((str(folder / REPORT_NAME), args))
+            self._thread = threading.Thread(
+                target=self._talk, args=(proc, request), name="wsr-report", daemon=True
+            )
+            self._thread.start()
+        self._proc = proc
+
+    def _talk(self, proc: subprocess.Popen[bytes], request: bytes) -> None:
+        try:
+            self._reply = proc.communicate(request)
+        except OSError as exc:  # the process is gone: finish() draws here
+            log.debug("report process: %s", exc)
+
+    def _drawn(self) -> bool:
+        """Wait for the process; whether it drew the report (a reported error raises)."""
+        if self._thread is None or self._proc is None:
+            return False
+        self._thread.join()
+        out, err = self._reply or (b"", b"")
+        try:
+            status, message = pickle.loads(out)
+        except Exception:  # died before answering: say why, draw here
+            tail = err.decode(errors="replace").strip().splitlines()[-1:] or ["no output"]
+            log.warning(
+                "report process failed (exit %s: %s); drawing the report here",
+                self._proc.returncode,
+                tail[0],
+            )
+            return False
+        if status == "error":
+            raise ResultError(str(message))
+        return status == "ok"
+
+    def finish(self, path: Path) -> Path:
+        """Wait for the drawing, move it to ``path`` and return that."""
+        src = self._folder / REPORT_NAME
+        try:
+            if not self._drawn():
+                _render(str(src), self._args)
+            shutil.move(src, path)
+        finally:
+            shutil.rmtree(self._folder, ignore_errors=True)
+        return path
+
+    def discard(self) -> None:
+        """Drop the report (the caller's write failed): wait for the process, clean up."""
+        try:
+            self._drawn()
+        except ResultError as exc:  # the write's own error is the one to report
+            log.debug("discarded report failed too: %s", exc)
+        shutil.rmtree(self._folder, ignore_errors=True)
+
+
+class ReportProcess:
+    """A ``python -m wsr_gtsam.viz.background`` process for one ``report.png``, warming
+    up from the moment it is created."""
+
+    def __init__(self) -> None:
+        self._proc: subprocess.Popen[bytes] | None = None
+        env = dict(os.environ)
+        # the child imports this copy of the package, wherever it was found
+        root = str(Path(__file__).resolve().parents[2])
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
+        try:
+            self._proc = subprocess.Popen(
+                [sys.executable, "-m", "wsr_gtsam.viz.background"],
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                env=env,
+            )
+        except OSError as exc:
+            log.warning("cannot start the report process (%s); drawing in this one", exc)
+
+    def start(
+        self,
+        estimate: object,
+        *,
+        dots_by_stage: Mapping[str, FloatArray],
+        shapes_by_stage: Mapping[str, WindowShapeLike | str | None],
+        **kwargs: Any,
+    ) -> Pending:
+        """Begin drawing the report of ``estimate`` (``render_report``'s arguments);
+        one report per process."""
+        args: dict[str, Any] = {
+            "estimate": estimate,
+            "dots_by_stage": {k: np.asarray(v, dtype=float) for k, v in dots_by_stage.items()},
+            "shapes_by_stage": {k: _plain_shape(v) for k, v in shapes_by_stage.items()},
+            **kwargs,
+        }
+        folder = Path(tempfile.mkdtemp(prefix="wsr-report-"))
+        proc, self._proc = self._proc, None
+        return Pending(proc, folder, args)
+
+    def close(self) -> None:
+        """End a process that was never given a report (e.g. the run failed)."""
+        if self._proc is not None:
+            proc, self._proc = self._proc, None
+            proc.kill()
+            proc.communicate()
+
+    def __enter__(self) -> ReportProcess:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def main() -> None:
+    """The report process: warm up, read one pickled request on stdin, draw it, answer
+    ``("ok", path)`` or ``("error", message)`` on stdout; end of input ends it."""
+    _warm_up()
+    try:
+        path, args = pickle.load(sys.stdin.buffer)
+    except EOFError:
+        return
+    try:
+        reply: tuple[str, str] = ("ok", _render(path, args))
+    except WsrError as exc:
+        reply = ("error", str(exc))
+    sys.stdout.buffer.write(pickle.dumps(reply))
+    sys.stdout.buffer.flush()
+
+
+if __name__ == "__main__":
+    main()
