@@ -184,13 +184,20 @@ def read_decode_s(path: Path) -> float:
 
 
 def _parse_timings(stdout: str) -> dict[str, float]:
-    line = next((ln for ln in stdout.splitlines() if ln.startswith("timings:")), None)
-    if line is None:
+    lines = stdout.splitlines()
+    at = next((i for i, ln in enumerate(lines) if ln.startswith("timings:")), None)
+    if at is None:
         raise EstimationError("wsr optimize printed no timings line")
+    text = lines[at]
+    for ln in lines[at + 1 :]:  # the line may be wrapped: continuations are indented
+        if not ln.startswith(" "):
+            break
+        text += " " + ln.strip()
     out: dict[str, float] = {}
-    for part in line.removeprefix("timings:").split(","):
-        name, value, _unit = part.split()
-        out[name] = float(value)
+    for part in text.removeprefix("timings:").split(","):
+        if part.strip():
+            name, value, _unit = part.split()
+            out[name] = float(value)
     return out
 
 
@@ -277,9 +284,65 @@ def cli_table(runs: list[CliRun]) -> str:
     return "\n".join(lines) + "\n"
 
 
+RESULTS_MD = Path(__file__).resolve().parent / "results" / "pipeline_cli.md"
+
+
+def _row_key(r: CliRun) -> tuple[str, str, int]:
+    return (r.code, r.preset, r.laps)
+
+
+def load_rows(path: Path) -> list[CliRun]:
+    """The rows measured so far (the JSON kept next to the table); none if absent."""
+    import json
+
+    if not path.is_file():
+        return []
+    return [CliRun(**d) for d in json.loads(path.read_text(encoding="utf-8"))["rows"]]
+
+
+def save_rows(path: Path, rows: list[CliRun], notes: list[str]) -> None:
+    """Rows sorted by preset, code and laps; ``notes`` say under what each run ran."""
+    import dataclasses
+    import json
+
+    order = sorted(rows, key=lambda r: (r.preset, r.code, r.laps))
+    doc = {"rows": [dataclasses.asdict(r) for r in order], "notes": notes}
+    path.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
+
+
+def merge_rows(old: list[CliRun], new: list[CliRun]) -> list[CliRun]:
+    """``old`` with each (code, preset, laps) that ``new`` measured again replaced."""
+    fresh = {_row_key(r) for r in new}
+    return [r for r in old if _row_key(r) not in fresh] + new
+
+
+def render(rows: list[CliRun], notes: list[str]) -> str:
+    """The Markdown of ``pipeline_cli.md`` from every row kept."""
+    order = sorted(rows, key=lambda r: (r.preset, r.code, r.laps))
+    return (
+        "# `wsr optimize` end to end\n\n"
+        "Simulated paper-window logs (30 Hz odometry, 10 Hz scans), each row one run of "
+        "`wsr optimize` as a subprocess, with the read+decode time of the same log measured "
+        "just before it in the same run. Stage columns are the wall seconds `wsr optimize` "
+        "prints; process CPU is the child's user + system time (including the report "
+        "process), which a shared machine's load inflates less than wall time. Rows of "
+        "different runs (see the notes) compare only through their own read+decode "
+        "column.\n\n"
+        + cli_table(order)
+        + "\nRuns (`python -m benchmarks.pipeline`; the rows of each run replace the same "
+        "code/preset/laps rows of earlier ones):\n\n" + "".join(f"* {n}\n" for n in notes)
+    )
+
+
 def main() -> None:
-    """Time ``wsr optimize`` on simulated logs of several lengths, both presets."""
+    """Time ``wsr optimize`` on simulated logs of several lengths, both presets.
+
+    Each row is saved as soon as it is measured (``--out`` with ``.json`` beside it) and
+    merged with the rows of earlier runs, so a long run can be stopped and resumed:
+    ``--resume`` skips the (code, preset, laps) rows already kept. ``--log-dir`` keeps
+    the simulated logs between runs (a 55-lap log takes minutes to simulate)."""
     import argparse
+    import os
     import platform
     import sys
     import tempfile
@@ -287,29 +350,54 @@ def main() -> None:
     from benchmarks.provenance import code_version
 
     ap = argparse.ArgumentParser(description="time `wsr optimize` itself, stage by stage")
-    ap.add_argument("--laps", default="1,3,10,30")
+    ap.add_argument("--laps", default="1,3,10", help="comma list, e.g. 30,55 (≈ 1 h of log)")
     ap.add_argument("--presets", default="default,paper")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument(
         "--compare", default="", help="NAME=DIR: also run the code in DIR (same logs, same run)"
     )
     ap.add_argument("--compare-presets", default="default", help="presets to run DIR's code on")
-    ap.add_argument(
-        "--out", default=str(Path(__file__).resolve().parent / "results" / "pipeline_cli.md")
-    )
+    ap.add_argument("--out", default=str(RESULTS_MD))
+    ap.add_argument("--log-dir", default="", help="keep the simulated logs here (reused)")
+    ap.add_argument("--resume", action="store_true", help="skip rows already in --out's JSON")
+    ap.add_argument("--fresh", action="store_true", help="drop the rows kept from earlier runs")
     a = ap.parse_args()
+    out = Path(a.out)
+    store = out.with_suffix(".json")
+    kept = [] if a.fresh else load_rows(store)
+    old_notes: list[str] = []
+    if store.is_file() and not a.fresh:
+        import json
+
+        old_notes = list(json.loads(store.read_text(encoding="utf-8")).get("notes", []))
     here = Path(__file__).resolve().parents[1]
     codes = [(code_version(), here)]
     if a.compare:
         name, _, d = a.compare.partition("=")
         codes.insert(0, (name, Path(d)))
-    runs: list[CliRun] = []
+    done = {_row_key(r) for r in kept}
+    blas = os.environ.get("OPENBLAS_NUM_THREADS", "unset")
+    note = (
+        f"laps {a.laps}, presets {a.presets}, seed {a.seed}, code "
+        + ", ".join(c for c, _ in codes)
+        + f": {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"OPENBLAS_NUM_THREADS={blas}, nice {os.nice(0)}, load average at the start "
+        f"{os.getloadavg()[0]:.1f}"
+    )
+    notes = [*old_notes, note]
+    new: list[CliRun] = []
     with tempfile.TemporaryDirectory() as tmp:
+        logs = Path(a.log_dir) if a.log_dir else Path(tmp)
+        logs.mkdir(parents=True, exist_ok=True)
         for laps in [int(x) for x in a.laps.split(",") if x]:
-            path = make_log(Path(tmp) / f"laps{laps}.mcap", laps, seed=a.seed)
+            path = logs / f"laps{laps}_seed{a.seed}.mcap"
+            if not path.is_file():
+                make_log(path, laps, seed=a.seed)
             for p in a.presets.split(","):
                 for code, d in codes:  # interleaved: each log, each preset, each code in turn
                     if d != here and p not in a.compare_presets.split(","):
+                        continue
+                    if a.resume and (code, p, laps) in done:
                         continue
                     rd = read_decode_s(path)
                     wall, stages, info = run_cli(path, p, Path(tmp) / "out", d, sys.executable, {})
@@ -317,20 +405,16 @@ def main() -> None:
                     kf = info["keyframes"]
                     r = CliRun(code, p, laps, len(kf) if isinstance(kf, list) else int(kf),  # type: ignore[call-overload]
                                dur, rd, wall, stages)  # fmt: skip
-                    runs.append(r)
+                    new.append(r)
                     print(cli_table([r]).splitlines()[2], flush=True)
-    import os
-
-    blas = os.environ.get("OPENBLAS_NUM_THREADS", "unset")
-    text = (
-        "# `wsr optimize` end to end\n\n"
-        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, load average "
-        f"{os.getloadavg()[0]:.1f} at the end, OPENBLAS_NUM_THREADS={blas}; simulated "
-        f"paper-window logs (seed {a.seed}, 30 Hz odometry, 10 Hz scans), one run each, "
-        "interleaved. Stage columns are the wall seconds `wsr optimize` prints; "
-        "process CPU is the child's user + system time.\n\n" + cli_table(runs)
-    )
-    Path(a.out).write_text(text)
+                    rows = merge_rows(kept, new)
+                    save_rows(store, rows, notes)
+                    out.write_text(render(rows, notes), encoding="utf-8")
+    rows = merge_rows(kept, new)
+    notes[-1] += f", at the end {os.getloadavg()[0]:.1f}"
+    save_rows(store, rows, notes)
+    text = render(rows, notes)
+    out.write_text(text, encoding="utf-8")
     print(text)
 
 

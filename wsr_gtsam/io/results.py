@@ -580,6 +580,11 @@ def write_window_json(path: str | Path, doc: Mapping[str, Any]) -> Path:
     """Validate and write a ``window.json`` document (UTF-8, indented, no NaN)."""
     p = Path(path)
     validate_window(dict(doc), str(p))
+    return _dump_window_json(p, doc)
+
+
+def _dump_window_json(p: Path, doc: Mapping[str, Any]) -> Path:
+    """Write an already validated ``window.json`` document."""
     p.write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n", encoding="utf-8")
     return p
 
@@ -682,7 +687,7 @@ def write_result_folder(
             source=source,
             calibration=calibration,
         )
-        write_window_json(tmp / names["window_json"], doc)
+        _dump_window_json(tmp / names["window_json"], doc)  # window_document validated it
         tums: dict[str, tuple[npt.ArrayLike, npt.ArrayLike]] = {
             f"{st}_tum": (estimate.stamps_ns, getattr(estimate, st)) for st in STAGES
         }
