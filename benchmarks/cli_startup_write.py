@@ -6,8 +6,10 @@ fresh interpreters:
 * ``wsr --help`` and ``wsr optimize --help`` (wall time of the whole process);
 * which heavy libraries ``wsr optimize --no-report`` and ``wsr optimize``
   import (gtsam, rerun, matplotlib, the drivers);
-* the ``write`` timing ``wsr optimize`` reports on the bundled recording, with
-  and without ``report.png``, and the drawing of the report alone.
+* the ``write`` timing ``wsr optimize`` reports on the bundled recording: with
+  ``report.png`` drawn by the report process (as ``wsr optimize`` does), drawn in
+  this process after the other files (as before), without it, and the drawing of
+  the report alone in a process that has matplotlib loaded.
 
 Medians of K interleaved repeats; the Markdown table goes to ``--out``.
 """
@@ -32,15 +34,22 @@ _OPTIMIZE = """
 import json, sys, time
 HEAVY = ("gtsam", "rerun", "matplotlib", "drivers")
 from wsr_gtsam.config import preset
-from wsr_gtsam.pipeline import optimize_log, write_report
-report = sys.argv[2] == "report"
-res = optimize_log(sys.argv[1], preset("default"), out_dir=sys.argv[3], report=report)
-t = time.perf_counter()
-if report:
-    write_report(res, sys.argv[3] + "/again.png")
-draw = time.perf_counter() - t
+from wsr_gtsam.pipeline import optimize_log, write_outputs, write_report
+mode, out = sys.argv[2], sys.argv[3]
+if mode == "inline":  # the report drawn in this process after the other files (before)
+    res = optimize_log(sys.argv[1], preset("default"), out_dir=None)
+    t = time.perf_counter()
+    write_outputs(res, out, report=True)
+    write = time.perf_counter() - t
+else:  # as wsr optimize: the report process started with the run
+    res = optimize_log(sys.argv[1], preset("default"), out_dir=out, report=mode == "report")
+    write = res.timings_s["write"]
 heavy = sorted({m.split(".")[0] for m in sys.modules} & set(HEAVY))
-print(json.dumps({"write": res.timings_s["write"], "draw_again": draw, "heavy": heavy}))
+t = time.perf_counter()
+if mode == "report":
+    write_report(res, out + "/again.png")
+draw = time.perf_counter() - t
+print(json.dumps({"write": write, "draw_again": draw, "heavy": heavy}))
 """
 
 
@@ -56,10 +65,10 @@ def _wall(args: list[str]) -> float:
     return time.perf_counter() - t
 
 
-def _optimize(report: bool) -> dict[str, object]:
+def _optimize(mode: str) -> dict[str, object]:
     with tempfile.TemporaryDirectory() as d:
         out = subprocess.run(
-            [sys.executable, "-c", _OPTIMIZE, str(LOG), "report" if report else "none", d],
+            [sys.executable, "-c", _OPTIMIZE, str(LOG), mode, d],
             check=True, capture_output=True, text=True, env=_env(), cwd=ROOT,
         )  # fmt: skip
     return dict(json.loads(out.stdout.strip().splitlines()[-1]))
@@ -75,9 +84,10 @@ def main() -> None:
         "floor: python -c 'import typer' (s)": [],
         "wsr --help (s)": [],
         "wsr optimize --help (s)": [],
-        "write, report.png (s)": [],
+        "write, report.png by the report process (s)": [],
+        "write, report.png drawn here after the other files (before) (s)": [],
         "write, --no-report (s)": [],
-        "report.png drawn again (s)": [],
+        "report.png drawn again, in-process, matplotlib loaded (s)": [],
     }
     heavy: dict[str, list[str]] = {}
     for _ in range(a.repeats):
@@ -86,12 +96,18 @@ def main() -> None:
         )
         rows["wsr --help (s)"].append(_wall([*cli, "--help"]))
         rows["wsr optimize --help (s)"].append(_wall([*cli, "optimize", "--help"]))
-        with_report = _optimize(True)
-        without = _optimize(False)
-        rows["write, report.png (s)"].append(float(with_report["write"]))  # type: ignore[arg-type]
-        rows["report.png drawn again (s)"].append(float(with_report["draw_again"]))  # type: ignore[arg-type]
+        background = _optimize("report")
+        inline = _optimize("inline")
+        without = _optimize("none")
+        rows["write, report.png by the report process (s)"].append(float(background["write"]))  # type: ignore[arg-type]
+        rows["write, report.png drawn here after the other files (before) (s)"].append(
+            float(inline["write"])  # type: ignore[arg-type]
+        )
+        rows["report.png drawn again, in-process, matplotlib loaded (s)"].append(
+            float(background["draw_again"])  # type: ignore[arg-type]
+        )
         rows["write, --no-report (s)"].append(float(without["write"]))  # type: ignore[arg-type]
-        heavy = {"optimize": with_report["heavy"], "optimize --no-report": without["heavy"]}  # type: ignore[dict-item]
+        heavy = {"optimize": background["heavy"], "optimize --no-report": without["heavy"]}  # type: ignore[dict-item]
     lines = [
         "# wsr start-up and writing",
         "",
@@ -106,7 +122,7 @@ def main() -> None:
     ]
     for name, v in rows.items():
         lines.append(f"| {name} | {statistics.median(v):.3f} | {min(v):.3f} | {max(v):.3f} |")
-    lines += ["", "Heavy libraries imported (of " + ", ".join(HEAVY) + "):", ""]
+    lines += ["", "Heavy libraries imported in the main process (of " + ", ".join(HEAVY) + "):", ""]
     for name, mods in heavy.items():
         lines.append(f"* `wsr {name}`: {', '.join(mods) or 'none'}")
     lines.append("")
