@@ -311,7 +311,7 @@ class Estimator:
         self.graph.between.append(edge)
         self.keyframes.append(kf)
         # no initial guess: the solver takes the current estimate of a carried forward by
-        # the edge, read only if it needs one (a held-back leaf enters at its exact MAP)
+        # the edge, read only if it needs one (a held-back leaf enters at its anchor's value)
         self.solver.add_between(edge)
         n_loops = len(self.detector.loops)
         self.detector.add(kf.k, kf.ekf, d, sigma)

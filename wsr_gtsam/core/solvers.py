@@ -149,8 +149,8 @@ class IncrementalSolver:
     def add_between(self, edge: BetweenEdge, initial_b: FloatArray | None = None) -> None:
         """Between factor a → b and the initial guess of the new vertex b.
 
-        A held-back leaf does not need ``initial_b``: it enters iSAM2 at its exact MAP
-        (the anchor's estimate composed with the chain's measurements). Without
+        A held-back leaf does not need ``initial_b``: it enters iSAM2 at the anchor's
+        value composed with the chain's measurements (``_hand_over_chain``). Without
         ``initial_b`` another vertex starts at a's current estimate composed with d, read
         only then."""
         factor = between_factor(edge)
