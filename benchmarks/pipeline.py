@@ -169,18 +169,24 @@ class CliRun:
     read_decode_s: float
     wall_s: float
     stage_s: dict[str, float]
+    read_decode_cpu_s: float = 0.0  # CPU s of the same read (0: not measured)
 
 
 def read_decode_s(path: Path) -> float:
     """Seconds to read and decode every record of ``path`` (the floor of any pipeline)."""
+    return read_decode(path)[0]
+
+
+def read_decode(path: Path) -> tuple[float, float]:
+    """Wall and CPU seconds to read and decode every record of ``path``."""
     cfg = preset("default")
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     with LogReader(path, cfg.topics) as reader:
         n = sum(1 for _ in reader.records())
-    dt = time.perf_counter() - t0
+    dt, dc = time.perf_counter() - t0, time.process_time() - c0
     if n == 0:
         raise EstimationError(f"{path.name}: no records")
-    return dt
+    return dt, dc
 
 
 def _parse_timings(stdout: str) -> dict[str, float]:
@@ -247,18 +253,23 @@ def cli_table(runs: list[CliRun]) -> str:
     lines = [
         "| code | preset | laps | keyframes | log s | read+decode s | wall s | "
         + " | ".join(f"{s} s" for s in CLI_STAGES)
-        + " | process CPU s | × real time | wall / read+decode |",
+        + " | process CPU s | × real time | wall / read+decode | × real time (CPU) "
+        "| CPU / read+decode CPU |",
         "| --- | --- | --- | --- | --- | --- | --- | "
         + " | ".join("---" for _ in CLI_STAGES)
-        + " | --- | --- | --- |",
+        + " | --- | --- | --- | --- | --- |",
     ]
     for r in runs:
         stages = " | ".join(f"{r.stage_s.get(s, 0.0):.2f}" for s in CLI_STAGES)
+        cpu = r.stage_s.get("cpu", 0.0)
+        by_cpu = f"{r.log_duration_s / cpu:.0f}" if cpu > 0 else "–"
+        over_cpu = f"{cpu / r.read_decode_cpu_s:.1f}" if r.read_decode_cpu_s > 0 else "–"
         lines.append(
             f"| {r.code} | {r.preset} | {r.laps} | {r.n_keyframes} | {r.log_duration_s:.0f} | "
-            f"{r.read_decode_s:.2f} | {r.wall_s:.2f} | {stages} | {r.stage_s.get('cpu', 0.0):.1f} "
+            f"{r.read_decode_s:.2f} | {r.wall_s:.2f} | {stages} | {cpu:.1f} "
             f"| "
-            f"{r.log_duration_s / r.wall_s:.0f} | {r.wall_s / r.read_decode_s:.1f} |"
+            f"{r.log_duration_s / r.wall_s:.0f} | {r.wall_s / r.read_decode_s:.1f} | {by_cpu} "
+            f"| {over_cpu} |"
         )
     lines += ["", "Fitted exponent of time against keyframes (t ∝ N^p), 3 laps and more:", ""]
     lines += ["| code | preset | wall | process CPU | window_graph | shape | read_and_estimate |"]
@@ -325,9 +336,10 @@ def render(rows: list[CliRun], notes: list[str]) -> str:
         "`wsr optimize` as a subprocess, with the read+decode time of the same log measured "
         "just before it in the same run. Stage columns are the wall seconds `wsr optimize` "
         "prints; process CPU is the child's user + system time (including the report "
-        "process), which a shared machine's load inflates less than wall time. Rows of "
-        "different runs (see the notes) compare only through their own read+decode "
-        "column.\n\n"
+        "process), which a shared machine's load inflates far less than wall time: on a "
+        "loaded host read the CPU columns (× real time and the ratio to the read+decode "
+        "CPU time of the same log). Rows of different runs (see the notes) compare only "
+        "through their own read+decode columns.\n\n"
         + cli_table(order)
         + "\nRuns (`python -m benchmarks.pipeline`; the rows of each run replace the same "
         "code/preset/laps rows of earlier ones):\n\n" + "".join(f"* {n}\n" for n in notes)
@@ -361,9 +373,16 @@ def main() -> None:
     ap.add_argument("--log-dir", default="", help="keep the simulated logs here (reused)")
     ap.add_argument("--resume", action="store_true", help="skip rows already in --out's JSON")
     ap.add_argument("--fresh", action="store_true", help="drop the rows kept from earlier runs")
+    ap.add_argument("--render", action="store_true", help="only rewrite the table from the JSON")
     a = ap.parse_args()
     out = Path(a.out)
     store = out.with_suffix(".json")
+    if a.render:
+        import json
+
+        notes_kept = list(json.loads(store.read_text(encoding="utf-8")).get("notes", []))
+        out.write_text(render(load_rows(store), notes_kept), encoding="utf-8")
+        return
     kept = [] if a.fresh else load_rows(store)
     old_notes: list[str] = []
     if store.is_file() and not a.fresh:
@@ -399,12 +418,12 @@ def main() -> None:
                         continue
                     if a.resume and (code, p, laps) in done:
                         continue
-                    rd = read_decode_s(path)
+                    rd, rd_cpu = read_decode(path)
                     wall, stages, info = run_cli(path, p, Path(tmp) / "out", d, sys.executable, {})
                     dur = (int(info["end_stamp_ns"]) - int(info["start_stamp_ns"])) * 1e-9  # type: ignore[call-overload]
                     kf = info["keyframes"]
                     r = CliRun(code, p, laps, len(kf) if isinstance(kf, list) else int(kf),  # type: ignore[call-overload]
-                               dur, rd, wall, stages)  # fmt: skip
+                               dur, rd, wall, stages, rd_cpu)  # fmt: skip
                     new.append(r)
                     print(cli_table([r]).splitlines()[2], flush=True)
                     rows = merge_rows(kept, new)
