@@ -174,6 +174,7 @@ def solve_window_graph(
     wc = config.window
     t_start = time.perf_counter()
     run, values, poses_all = prepare_batch(problem, config, initial_kind, initial_corners)
+    initial_edges = _edge_lengths(run.model.corners(values))
     N = len(problem.key_stamps_ns)
     params = lm_params(wc.max_iterations, 1e-7)
     # intermediate stages only have to bring the new keyframes near the answer
@@ -207,6 +208,7 @@ def solve_window_graph(
         poses_all[:n] = poses_of(values, n)
         n_done = n
     t_solve = time.perf_counter() - t_start
+    _check_drift(initial_edges, _edge_lengths(run.model.corners(values)), wc.initial_gate_m)
     result = _result(run, values, graph, edge_of, weights, stats, iterations, t_start, t_solve)
     if lag is not None:
         c = lag.counts
@@ -216,6 +218,32 @@ def solve_window_graph(
             stage_max_active=c.max_active, stage_marginalised=c.marginalised,
         )  # fmt: skip
     return result
+
+
+def _edge_lengths(corners: npt.ArrayLike) -> FloatArray:
+    """Lengths (m) of a closed outline's edges, corner i to corner i + 1."""
+    c = np.asarray(corners, dtype=float)
+    return np.asarray(np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1), dtype=float)
+
+
+def _check_drift(initial: FloatArray, final: FloatArray, gate_m: float) -> None:
+    """Refuse a window whose edge grew or shrank by more than the first association gate.
+
+    The first round associates only dots within ``gate_m`` of the initial window;
+    an edge that ends farther than that from where it started rests on dots that
+    were not the frame's at the start (a wall or a box taken for it as the
+    association followed the solve), so its size and σ would be a confident wrong
+    answer.
+    """
+    moved = np.abs(np.asarray(final) - np.asarray(initial))
+    j = int(np.argmax(moved))
+    if moved[j] > gate_m:
+        raise EstimationError(
+            f"window graph: edge {j} went from {initial[j]:.3f} m to {final[j]:.3f} m, more "
+            f"than window.initial_gate_m = {gate_m:g} m from the initial window: its dots "
+            "are not the ones first associated with it (walls or clutter taken for the "
+            "frame?); no trustworthy window"
+        )
 
 
 def prepare_batch(
