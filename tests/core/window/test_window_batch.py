@@ -13,6 +13,7 @@ from wsr_gtsam.core.dots import interpolate_poses
 from wsr_gtsam.core.metrics import corner_errors
 from wsr_gtsam.core.window import batch as wb
 from wsr_gtsam.core.window import problem as wp
+from wsr_gtsam.errors import EstimationError
 
 
 @pytest.fixture(scope="module")
@@ -175,3 +176,14 @@ def test_grouped_and_separate_factors_solve_alike(lap: Synth) -> None:
     a = wb.solve_window_graph(problem_of(lap), cfg, initial_kind="rectangle", initial_corners=init)
     assert a.stats["factors"] < b.stats["factors"]
     np.testing.assert_allclose(a.shape.corners, b.shape.corners, atol=5e-5)
+
+
+def test_a_window_whose_edge_ran_beyond_the_first_gate_is_refused() -> None:
+    """An edge ending more than ``initial_gate_m`` from its initial length is an error."""
+    square = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    grown = square.copy()
+    grown[1:3, 0] += 0.15  # edges 0 and 2 grow by 0.15 m: a wall taken for the frame
+    initial, final = wb._edge_lengths(square), wb._edge_lengths(grown)
+    wb._check_drift(initial, wb._edge_lengths(square + 0.05), 0.10)  # a shift is no drift
+    with pytest.raises(EstimationError, match=r"edge 0 went from 1\.000 m to 1\.150 m"):
+        wb._check_drift(initial, final, 0.10)
