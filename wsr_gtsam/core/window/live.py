@@ -86,6 +86,8 @@ from wsr_gtsam.core.window.model import (
     RectangleModel,
     WindowModel,
     X,
+    copy_value,
+    factor_keys,
     make_window_model,
     mount_lateral_of,
     mount_rotation_of,
@@ -411,7 +413,7 @@ class LiveWindowGraph:
         out: list[tuple[gtsam.NonlinearFactor, Signature]] = []
         for i in range(fixed.size()):
             f = fixed.at(i)
-            keys = _keys(f)
+            keys = factor_keys(f)
             sig: Signature = (type(f).__name__, keys)
             if not any(self._gone(q) for q in keys):
                 out.append((f, sig))
@@ -540,7 +542,7 @@ class LiveWindowGraph:
         N = len(ks)
         active = gtsam.Values()
         for q in graph.keyVector():
-            _copy_value(active, values, int(q))
+            copy_value(active, values, int(q))
         opt = gtsam.LevenbergMarquardtOptimizer(graph, active, lm_params(self.max_iterations, 1e-5))
         solved = opt.optimize()
         values.update(solved)
@@ -672,17 +674,17 @@ class LiveWindowGraph:
         old = gtsam.NonlinearFactorGraph()
         for i in range(graph.size()):
             f = graph.at(i)
-            if f is not None and any(q in leaving for q in _keys(f)):
+            if f is not None and any(q in leaving for q in factor_keys(f)):
                 old.add(f)
-        fixed_sigs = [sig for f, sig in fixed if any(q in leaving for q in _keys(f))]
+        fixed_sigs = [sig for f, sig in fixed if any(q in leaving for q in factor_keys(f))]
         order = gtsam.Ordering()
         for q in sorted(leaving):
             order.push_back(q)
         _, rest = old.linearize(values).eliminatePartialSequential(order)
         marginal = gtsam.HessianFactor(rest)
         lin = gtsam.Values()
-        for q in _keys(marginal):
-            _copy_value(lin, values, q)
+        for q in factor_keys(marginal):
+            copy_value(lin, values, q)
         self._summary = [gtsam.LinearContainerFactor(marginal, lin)]
         self._absorbed.update(fixed_sigs)
         for k in range(self._k0, k1):  # held from now on in ``_poses``
@@ -692,19 +694,6 @@ class LiveWindowGraph:
         self._lin_corners = self._model.corners(values)
         self._lin_calibration = np.asarray(values.atVector(KEY_C), dtype=float).copy()
         self._relinearize = False
-
-
-def _keys(factor: gtsam.NonlinearFactor | gtsam.GaussianFactor) -> tuple[int, ...]:
-    """A factor's keys (GTSAM's ``keys()`` is a list, not a dict view)."""
-    return tuple(int(q) for q in factor.keys())  # noqa: SIM118
-
-
-def _copy_value(dst: gtsam.Values, src: gtsam.Values, key: int) -> None:
-    """Insert ``src``'s value of ``key`` into ``dst`` (the window graph's Pose2 / vector kinds)."""
-    if chr(gtsam.Symbol(key).chr()) in "xw":
-        dst.insert(key, src.atPose2(key))
-    else:
-        dst.insert(key, src.atVector(key))
 
 
 def _tail(dots: AnchoredDots, d0: int) -> AnchoredDots:

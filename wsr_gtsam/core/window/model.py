@@ -45,6 +45,19 @@ def key_dim(key: int) -> int:
     return dims[ch]
 
 
+def factor_keys(factor: gtsam.NonlinearFactor | gtsam.GaussianFactor) -> tuple[int, ...]:
+    """A factor's keys (GTSAM's ``keys()`` is a list, not a dict view)."""
+    return tuple(int(q) for q in factor.keys())  # noqa: SIM118
+
+
+def copy_value(dst: gtsam.Values, src: gtsam.Values, key: int) -> None:
+    """Insert ``src``'s value of ``key`` into ``dst`` (the window graph's Pose2 / vector kinds)."""
+    if chr(gtsam.Symbol(key).chr()) in "xw":
+        dst.insert(key, src.atPose2(key))
+    else:
+        dst.insert(key, src.atVector(key))
+
+
 class WindowModel:
     """Window variables in the graph; maps values → lines (n_j, d_j) and corners."""
 

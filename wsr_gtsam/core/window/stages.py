@@ -54,7 +54,14 @@ from wsr_gtsam.core.window.assemble import (
 )
 from wsr_gtsam.core.window.factors import block_factor, dot_summary_factor, odometry_factor
 from wsr_gtsam.core.window.levenberg import levenberg_marquardt
-from wsr_gtsam.core.window.model import B, X, mount_lateral_of, mount_rotation_of
+from wsr_gtsam.core.window.model import (
+    B,
+    X,
+    copy_value,
+    factor_keys,
+    mount_lateral_of,
+    mount_rotation_of,
+)
 from wsr_gtsam.core.window.problem import AnchoredDots
 from wsr_gtsam.types import FloatArray, IntArray
 
@@ -94,19 +101,6 @@ class StageCounts:
     max_active: int = 0  # most keyframes in one stage's solve
     late_loops: int = 0  # loops with one end eliminated: priors through the held pose
     dropped_loops: int = 0  # loops with both ends eliminated on arrival (left out)
-
-
-def _keys(factor: gtsam.NonlinearFactor | gtsam.GaussianFactor) -> tuple[int, ...]:
-    """A factor's keys (GTSAM's ``keys()`` is a list, not a dict view)."""
-    return tuple(int(q) for q in factor.keys())  # noqa: SIM118
-
-
-def _copy_value(dst: gtsam.Values, src: gtsam.Values, key: int) -> None:
-    """Insert ``src``'s value of ``key`` into ``dst`` (the window graph's Pose2 / vector kinds)."""
-    if chr(gtsam.Symbol(key).chr()) in "xw":
-        dst.insert(key, src.atPose2(key))
-    else:
-        dst.insert(key, src.atVector(key))
 
 
 def _take(dots: AnchoredDots, idx: IntArray) -> AnchoredDots:
@@ -182,7 +176,7 @@ class FixedLagStages:
         graph = self._graph()
         active = gtsam.Values()
         for q in graph.keyVector():
-            _copy_value(active, values, int(q))
+            copy_value(active, values, int(q))
         solved, its = levenberg_marquardt(graph, active, params)
         values.update(solved)
         for k in range(self.k0, n):
@@ -315,7 +309,7 @@ class FixedLagStages:
                 return int(sym.index()) + 1
             return seg_entry.get(int(sym.index()), 1) if ch == "b" else 1
 
-        out = [(max(entry(q) for q in _keys(g.at(i))), g.at(i)) for i in range(g.size())]
+        out = [(max(entry(q) for q in factor_keys(g.at(i))), g.at(i)) for i in range(g.size())]
         return sorted(out, key=lambda t: t[0])  # stable: the order of fixed_factors
 
     def _add_fixed(self, n: int) -> None:
@@ -378,7 +372,7 @@ class FixedLagStages:
         old = gtsam.NonlinearFactorGraph()
         for i in range(graph.size()):
             f = graph.at(i)
-            if any(q in leaving for q in _keys(f)):
+            if any(q in leaving for q in factor_keys(f)):
                 old.add(f)
         order = gtsam.Ordering()
         for q in sorted(leaving):
@@ -386,12 +380,12 @@ class FixedLagStages:
         _, rest = old.linearize(self.values).eliminatePartialSequential(order)
         marginal = gtsam.HessianFactor(rest)
         lin = gtsam.Values()
-        for q in _keys(marginal):
-            _copy_value(lin, self.values, q)
+        for q in factor_keys(marginal):
+            copy_value(lin, self.values, q)
         self.summary = [gtsam.LinearContainerFactor(marginal, lin)]
 
         def keeps(f: gtsam.NonlinearFactor) -> bool:
-            return not any(q in leaving for q in _keys(f))
+            return not any(q in leaving for q in factor_keys(f))
 
         self.fixed = [f for f in self.fixed if keeps(f)]
         self.links = [f for f in self.links if keeps(f)]
