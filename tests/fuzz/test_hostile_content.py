@@ -3,7 +3,9 @@ naming the file (and topic and stamp), or its impossible messages dropped and co
 
 from __future__ import annotations
 
+import contextlib
 import logging
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -174,12 +176,21 @@ def test_solver_failure_is_a_project_error_naming_the_stage() -> None:
         gtsam.Marginals(fg, values)
 
 
-def test_repeated_warnings_are_one_line_per_kind(capsys: pytest.CaptureFixture[str]) -> None:
+@contextlib.contextmanager
+def _stderr_log() -> Iterator[None]:
+    """The CLI's stderr log line format on the root logger, for the duration."""
     root = logging.getLogger()
     h = logging.StreamHandler()
     h.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
     root.addHandler(h)
     try:
+        yield
+    finally:
+        root.removeHandler(h)
+
+
+def test_repeated_warnings_are_one_line_per_kind(capsys: pytest.CaptureFixture[str]) -> None:
+    with _stderr_log():
         tally = WarningTally.install(defer=True)
         lg = logging.getLogger("wsr_gtsam.test")
         for i in range(12):
@@ -189,8 +200,6 @@ def test_repeated_warnings_are_one_line_per_kind(capsys: pytest.CaptureFixture[s
         lg.warning("something else")
         assert capsys.readouterr().err == ""
         tally.flush()
-    finally:
-        root.removeHandler(h)
     lines = capsys.readouterr().err.splitlines()
     assert lines == [
         "WARNING wsr_gtsam.test: /odom message at stamp 0 ns is not after 0 ns: dropped (0 so far)"
@@ -253,18 +262,12 @@ def test_a_warning_the_command_printed_itself_is_not_logged_again(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
     """``forget`` drops a tallied warning whose exact text the command already showed."""
-    root = logging.getLogger()
-    h = logging.StreamHandler()
-    h.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
-    root.addHandler(h)
-    try:
+    with _stderr_log():
         tally = WarningTally.install(defer=True)
         lg = logging.getLogger("wsr_gtsam.test")
         lg.warning("%s: recovered from damage: %d damaged chunk skipped", "a.mcap", 1)
         lg.warning("odometry gap of 2.7 s: EKF restarted")
         tally.forget(["a.mcap: recovered from damage: 1 damaged chunk skipped"])
         tally.flush()
-    finally:
-        root.removeHandler(h)
     lines = capsys.readouterr().err.splitlines()
     assert lines == ["WARNING wsr_gtsam.test: odometry gap of 2.7 s: EKF restarted"]

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from wsr_gtsam.config import preset
+from wsr_gtsam.core.geometry import relative_pose
 from wsr_gtsam.core.window import (
     LiveWindowEstimate,
     LiveWindowGraph,
@@ -120,13 +121,7 @@ def test_a_late_loop_from_a_summarised_keyframe_becomes_a_prior(
     # the relative pose the current solution implies (to the newest old keyframe):
     # a loop consistent with the estimate must not move it
     ps, pe = est.poses[s], est.poses[len(est.poses) - 1]
-    c, sn = np.cos(ps[2]), np.sin(ps[2])
-    d = pe[:2] - ps[:2]
-    rel = (
-        c * d[0] + sn * d[1],
-        -sn * d[0] + c * d[1],
-        float(np.angle(np.exp(1j * (pe[2] - ps[2])))),
-    )
+    rel = tuple(float(v) for v in relative_pose(ps, pe))
     loop = LoopMeasurement(s, len(est.poses) - 1, rel, np.diag([1e-4, 1e-4, 1e-4]))
     with_loop = dataclasses.replace(nxt, loops=(loop,))
     got = graph.update(with_loop)

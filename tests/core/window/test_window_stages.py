@@ -9,6 +9,7 @@ import pytest
 
 from tests.core.window.window_synth import Synth, problem_of, synth
 from wsr_gtsam.config import Config, default_config
+from wsr_gtsam.core.geometry import relative_pose
 from wsr_gtsam.core.window import assemble as wa
 from wsr_gtsam.core.window import batch as wb
 from wsr_gtsam.core.window.model import poses_of
@@ -139,13 +140,7 @@ def test_the_lagged_stages_track_the_from_scratch_ones(two_laps: Synth) -> None:
     # a loop from a keyframe marginalised long before: a prior through its held pose
     s, e = 2, lag.n - 1
     ps, pe = full.poses[s], full.poses[e]
-    c, sn = np.cos(ps[2]), np.sin(ps[2])
-    d = pe[:2] - ps[:2]
-    rel = (
-        c * d[0] + sn * d[1],
-        -sn * d[0] + c * d[1],
-        float(np.angle(np.exp(1j * (pe[2] - ps[2])))),
-    )
+    rel = tuple(float(v) for v in relative_pose(ps, pe))
     looped = dataclasses.replace(problem, loops=(LoopMeasurement(s, e, rel, np.eye(3) * 1e-6),))
     _, lag_loop = _lag_stages(looped, cfg, _start(two_laps))
     assert lag_loop.counts.late_loops == 1 and lag_loop.counts.dropped_loops == 0
