@@ -44,6 +44,7 @@ from benchmarks.provenance import code_version
 
 if TYPE_CHECKING:
     from wsr_gtsam.config import Config
+    from wsr_gtsam.sim.simulate import Simulation
     from wsr_gtsam.sim.worlds import WorldParams
 
 SIDE_BOUND_M = 0.003
@@ -52,39 +53,81 @@ CHI2_2_3SIGMA = 11.829  # χ²₂ quantile at 0.9973 = −2 ln(1 − 0.9973)
 
 
 def run_world(
-    seed: int, config_path: Path | None = None, clear_view: bool = True
+    seed: int,
+    config_path: Path | None = None,
+    clear_view: bool = True,
+    cache: Path | None = None,
 ) -> dict[str, Any]:
     """World ``seed`` of the family through the estimator (``evaluate_world``).
 
     ``config_path``: a TOML file over the ``default`` preset (as ``wsr optimize
     --config``); ``clear_view=False``: the paper robot's uncut body, which hides the
-    near frame from a low laser (``WorldParams.robot``).
+    near frame from a low laser (``WorldParams.robot``); ``cache``: a folder
+    keeping each simulation, for repeated runs of the estimator on the same worlds.
     """
     from wsr_gtsam.config import default_config, load_config
     from wsr_gtsam.sim.worlds import draw_world
 
     config = load_config(config_path, default_config()) if config_path is not None else None
-    return evaluate_world(draw_world(seed), config, clear_view=clear_view)
+    return evaluate_world(draw_world(seed), config, clear_view=clear_view, cache=cache)
+
+
+def _simulator_digest() -> str:
+    """A hash of the simulator's sources: a cached simulation is reused only by the same code."""
+    import hashlib
+
+    import wsr_gtsam.sim
+
+    h = hashlib.sha256()
+    for path in sorted(Path(wsr_gtsam.sim.__file__).parent.glob("*.py")):
+        h.update(path.read_bytes())
+    return h.hexdigest()[:12]
+
+
+def _simulate_cached(world: WorldParams, clear_view: bool, cache: Path | None) -> Simulation:
+    """``simulate`` the world, or load the same simulation from ``cache`` (pickled)."""
+    import pickle
+
+    from wsr_gtsam.sim.simulate import simulate
+
+    if cache is None:
+        return simulate(world.sim_config(clear_view=clear_view), seed=world.seed)
+    path = cache / f"{_simulator_digest()}_{world.seed}_{'clear' if clear_view else 'uncut'}.pkl"
+    if path.exists():
+        with path.open("rb") as f:
+            sim: Simulation = pickle.load(f)
+        return sim
+    sim = simulate(world.sim_config(clear_view=clear_view), seed=world.seed)
+    cache.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".{time.time_ns()}.tmp")
+    with tmp.open("wb") as f:
+        pickle.dump(sim, f, protocol=pickle.HIGHEST_PROTOCOL)
+    tmp.replace(path)
+    return sim
 
 
 def evaluate_world(
-    world: WorldParams, config: Config | None = None, *, clear_view: bool = True
+    world: WorldParams,
+    config: Config | None = None,
+    *,
+    clear_view: bool = True,
+    cache: Path | None = None,
 ) -> dict[str, Any]:
     """One world through the estimator: errors, σ and z of sides, corners, heading.
 
-    ``config`` defaults to the ``default`` preset. The simulation's seed is the world's own.
+    ``config`` defaults to the ``default`` preset. The simulation's seed is the world's own;
+    ``cache``: a folder where the simulation is kept and reused (``_simulate_cached``).
     """
     from wsr_gtsam.config import default_config
     from wsr_gtsam.core.metrics import corner_errors, match_corners, signed_area
     from wsr_gtsam.core.window.batch import solve_for_estimator
     from wsr_gtsam.errors import WsrError
     from wsr_gtsam.pipeline import run_records
-    from wsr_gtsam.sim.simulate import simulate
 
     seed = world.seed
     out: dict[str, Any] = {"seed": seed, "params": world.as_dict(), "error": ""}
     t0 = time.perf_counter()
-    sim = simulate(world.sim_config(clear_view=clear_view), seed=seed)
+    sim = _simulate_cached(world, clear_view, cache)
     out["duration_s"] = sim.duration_s
     out["sim_s"] = time.perf_counter() - t0
     truth = np.array(sim.truth.corners, dtype=float)
@@ -406,17 +449,34 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="store_true",
         help="the paper robot's uncut body (hides the near frame from a low laser)",
     )
+    ap.add_argument(
+        "--seeds", type=str, default=None, help="comma list of world seeds (instead of --worlds)"
+    )
+    ap.add_argument(
+        "--cache",
+        type=Path,
+        default=None,
+        help="keep each simulation here and reuse it (same simulator code only)",
+    )
     a = ap.parse_args(argv)
     if a.worlds < 1 or a.jobs < 1 or a.first_seed < 0:
         ap.error("--worlds and --jobs must be ≥ 1, --first-seed ≥ 0")
     if a.from_json is not None:
         return _rerender(a.from_json, a.out, a.title)
-    seeds = list(range(a.first_seed, a.first_seed + a.worlds))
+    if a.seeds is not None:
+        try:
+            seeds = [int(v) for v in a.seeds.split(",") if v.strip()]
+        except ValueError:
+            ap.error(f"--seeds: not a comma list of integers: {a.seeds!r}")
+        if not seeds or min(seeds) < 0:
+            ap.error("--seeds: at least one seed, each ≥ 0")
+    else:
+        seeds = list(range(a.first_seed, a.first_seed + a.worlds))
     t0 = time.perf_counter()
     rows: list[dict[str, Any]] = []
     with ProcessPoolExecutor(max_workers=a.jobs) as pool:
         n = len(seeds)
-        for r in pool.map(run_world, seeds, [a.config] * n, [not a.uncut_body] * n):
+        for r in pool.map(run_world, seeds, [a.config] * n, [not a.uncut_body] * n, [a.cache] * n):
             rows.append(r)
             if r["error"]:
                 msg = r["error"][:100]
@@ -432,8 +492,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
     elapsed = time.perf_counter() - t0
     text = report(rows, seeds, elapsed)
+    which = (
+        f"--seeds {','.join(map(str, seeds))}"
+        if a.seeds is not None
+        else f"--worlds {a.worlds} --first-seed {a.first_seed}"
+    )
     cmd = (
-        f"python -m benchmarks.robustness --worlds {a.worlds} --first-seed {a.first_seed} "
+        f"python -m benchmarks.robustness {which} "
         f"--jobs {a.jobs}"
         + (f" --config {a.config}" if a.config is not None else "")
         + (" --uncut-body" if a.uncut_body else "")

@@ -54,3 +54,32 @@ def test_report_counts_and_z(tmp_path: Path) -> None:
     bad = tmp_path / "bad.json"
     bad.write_text("{")
     assert main(["--from-json", str(bad), "--out", str(out)]) == 1
+
+
+def test_simulation_cache_reuses_the_same_world(tmp_path: Path, monkeypatch: Any) -> None:
+    import benchmarks.robustness as rb
+    import wsr_gtsam.sim.simulate as simulate_module
+
+    calls: list[int] = []
+
+    def fake_simulate(config: Any, seed: int = 0) -> dict[str, Any]:
+        calls.append(seed)
+        return {"seed": seed, "laps": config.laps}
+
+    monkeypatch.setattr(simulate_module, "simulate", fake_simulate)
+    world = draw_world(7)
+    first = rb._simulate_cached(world, True, tmp_path)
+    again = rb._simulate_cached(world, True, tmp_path)
+    other_body = rb._simulate_cached(world, False, tmp_path)
+    assert first == again == other_body and calls == [7, 7]  # the uncut body is its own entry
+    assert len(list(tmp_path.glob("*.pkl"))) == 2 and not list(tmp_path.glob("*.tmp"))
+    assert rb._simulate_cached(world, True, None) == first and calls == [7, 7, 7]
+
+
+def test_seed_list_is_checked(capsys: Any) -> None:
+    import pytest
+
+    for bad in ("1,x", ",", "-3"):
+        with pytest.raises(SystemExit):
+            main(["--seeds", bad])
+    assert "--seeds" in capsys.readouterr().err
