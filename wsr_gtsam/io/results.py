@@ -43,6 +43,7 @@ from wsr_gtsam.config import Config, dump_config, load_config
 from wsr_gtsam.core.estimate import Calibration, Estimate, Loop
 from wsr_gtsam.core.metrics import STAGES, StageError, WindowShapeLike
 from wsr_gtsam.errors import ConfigError, ResultError
+from wsr_gtsam.io.text import Column, ZeroPadded, format_rows
 from wsr_gtsam.records import WindowTruth
 from wsr_gtsam.types import FloatArray, IntArray
 
@@ -224,16 +225,21 @@ def _check_poses(
 def format_tum(stamps_ns: npt.ArrayLike, poses: npt.ArrayLike) -> str:
     """TUM text of planar poses (x, y, θ) at integer-ns stamps."""
     s, p = _check_poses(stamps_ns, poses, "TUM trajectory")
-    lines = [TUM_HEADER]
     half = 0.5 * p[:, 2]
     qz, qw = np.sin(half), np.cos(half)
-    for k in range(len(s)):
-        # repr() is the shortest text that reads back to the same float
-        lines.append(
-            f"{_stamp_str(int(s[k]))} {float(p[k, 0])!r} {float(p[k, 1])!r} 0.0 0.0 0.0 "
-            f"{float(qz[k])!r} {float(qw[k])!r}"
-        )
-    return "\n".join(lines) + "\n"
+    # repr() of the floats: the shortest text that reads back to the same float
+    if np.any(s < 0):  # a negative stamp (seconds after a sign): row by row
+        lines = [TUM_HEADER]
+        for k in range(len(s)):
+            lines.append(
+                f"{_stamp_str(int(s[k]))} {float(p[k, 0])!r} {float(p[k, 1])!r} 0.0 0.0 0.0 "
+                f"{float(qz[k])!r} {float(qw[k])!r}"
+            )
+        return "\n".join(lines) + "\n"
+    sec, rem = np.divmod(s, 1_000_000_000)
+    cols: list[Column] = [sec, ".", ZeroPadded(rem, 9), " ", p[:, 0], " ", p[:, 1]]
+    cols += [" 0.0 0.0 0.0 ", qz, " ", qw]
+    return TUM_HEADER + "\n" + format_rows(cols)
 
 
 def write_tum(path: str | Path, stamps_ns: npt.ArrayLike, poses: npt.ArrayLike) -> Path:
@@ -302,24 +308,16 @@ def write_frame_dots(path: str | Path, dots_by_stage: Mapping[str, DotsLike]) ->
                 )
             if not np.all(np.isfinite(xy)):
                 raise ResultError(f"{p}: stage {stage!r}: a frame dot is not finite")
-            # The rows csv.writer would write (numbers never need quoting), formatted at
-            # once: str of the integers, repr of the floats (shortest round-trip form).
+            # The rows csv.writer would write (numbers never need quoting): str of the
+            # integers, repr of the floats (shortest round-trip form)
             lead = io.StringIO()
             csv.writer(lead, lineterminator="").writerow((stage, ""))
-            prefix = lead.getvalue()
-            f.writelines(
-                [
-                    f"{prefix}{a},{b},{c},{x!r},{y!r}\n"
-                    for a, b, c, x, y in zip(
-                        st.tolist(),
-                        kf.tolist(),
-                        sd.tolist(),
-                        xy[:, 0].tolist(),
-                        xy[:, 1].tolist(),
-                        strict=True,
+            if len(xy):
+                f.write(
+                    format_rows(
+                        [lead.getvalue(), st, ",", kf, ",", sd, ",", xy[:, 0], ",", xy[:, 1]]
                     )
-                ]
-            )
+                )
     return p
 
 
