@@ -78,3 +78,35 @@ def test_a_discarded_report_leaves_nothing(tmp_path: Path) -> None:
         folder = pending._folder
         pending.discard()
     assert not folder.exists() and not list(tmp_path.iterdir())
+
+
+def test_many_dots_and_poses_are_subsampled_before_the_pipe(tmp_path: Path) -> None:
+    """The process is sent only what is drawn, and draws the image drawn here from all."""
+    from wsr_gtsam.viz.subsample import MAX_PLOTTED_DOTS, MAX_PLOTTED_TRUTH, plotted
+
+    args = _args()
+    rng = np.random.default_rng(2)
+    n = 3 * MAX_PLOTTED_DOTS + 7
+    args["dots_by_stage"] = {
+        s: SHAPE.corners[rng.integers(0, 4, n)] + rng.normal(0, 0.01, (n, 2))
+        for s in ("measured", "ekf", "optimized")
+    }
+    e = args["estimate"]
+    m = 2 * MAX_PLOTTED_TRUTH + 3
+    ts = np.linspace(e.stamps_ns[0], e.stamps_ns[-1], m).astype(np.int64)  # type: ignore[attr-defined]
+    tp = np.column_stack([np.sin(np.arange(m) / 500), np.cos(np.arange(m) / 700), np.zeros(m)])
+    args["truth_poses"] = (ts, tp)
+    dots, truth = plotted(args["dots_by_stage"], (ts, tp))  # type: ignore[arg-type]
+    assert truth is not None
+    assert all(len(v) <= MAX_PLOTTED_DOTS for v in dots.values())
+    assert len(truth[0]) <= MAX_PLOTTED_TRUTH
+    assert truth[0][0] == ts[0] and truth[0][-1] == ts[-1]
+    again, truth2 = plotted(dots, truth)
+    assert truth2 is not None
+    assert all(np.array_equal(again[k], dots[k]) for k in dots)  # a second pass keeps all
+    assert np.array_equal(truth2[1], truth[1])
+    here = render_report(tmp_path / "here.png", **args)  # type: ignore[arg-type]
+    with ReportProcess() as rp:
+        a = dict(args)
+        there = rp.start(a.pop("estimate"), **a).finish(tmp_path / "there.png")  # type: ignore[arg-type]
+    assert np.array_equal(_pixels(here), _pixels(there))

@@ -30,6 +30,7 @@ import numpy as np
 from wsr_gtsam.core.metrics import WindowShapeLike
 from wsr_gtsam.errors import ResultError, WsrError
 from wsr_gtsam.types import FloatArray
+from wsr_gtsam.viz.subsample import plotted
 
 log = logging.getLogger(__name__)
 
@@ -181,10 +182,13 @@ class ReportProcess:
     ) -> Pending:
         """Begin drawing the report of ``estimate`` (``render_report``'s arguments);
         one report per process."""
+        # only what the report draws crosses the pipe: not every dot and true pose
+        dots, truth = plotted(dots_by_stage, kwargs.pop("truth_poses", None))
         args: dict[str, Any] = {
             "estimate": estimate,
-            "dots_by_stage": {k: np.asarray(v, dtype=float) for k, v in dots_by_stage.items()},
+            "dots_by_stage": dots,
             "shapes_by_stage": {k: _plain_shape(v) for k, v in shapes_by_stage.items()},
+            "truth_poses": truth,
             **kwargs,
         }
         folder = Path(tempfile.mkdtemp(prefix="wsr-report-"))

@@ -13,8 +13,9 @@ Figure 14. odom frame, metres, radians, seconds from the first keyframe.
 The axes of (a)–(c) are set by the trajectories and the windows, and by the
 frame dots only within their 1st–99th percentiles, so a few stray dots metres
 away cannot shrink the window to a corner of the panel. At most
-``MAX_PLOTTED_DOTS`` dots per stage are drawn (an even subsample: the files
-keep every dot).
+``MAX_PLOTTED_DOTS`` dots per stage and ``MAX_PLOTTED_TRUTH`` true poses are
+drawn, and the percentiles are those of the dots drawn (even subsamples, taken
+once by ``plotted``: the files keep every dot and pose).
 
 The image is always ``REPORT_SIZE_PX`` pixels (no tight bounding box), so
 tools and tests can rely on its size.
@@ -37,13 +38,15 @@ from matplotlib.ticker import MaxNLocator
 from wsr_gtsam.core.estimate import Estimate
 from wsr_gtsam.core.metrics import STAGES, WindowShapeLike, outline_residuals
 from wsr_gtsam.errors import ResultError
+from wsr_gtsam.viz.subsample import MAX_PLOTTED_DOTS, MAX_PLOTTED_TRUTH, plotted
+
+__all__ = ["MAX_PLOTTED_DOTS", "MAX_PLOTTED_TRUTH", "build_report", "plotted", "render_report"]
 
 FIGSIZE_IN = (16.0, 10.0)
 DPI = 100
 REPORT_SIZE_PX = (int(FIGSIZE_IN[0] * DPI), int(FIGSIZE_IN[1] * DPI))  # (width, height)
 TICKS = 6  # at most this many labelled ticks per axis: ticks are most of the drawing time
 PNG_COMPRESSION = 3  # zlib level: a fraction of the default's time for a slightly larger file
-MAX_PLOTTED_DOTS = 4000  # per stage and panel: enough to see the frame, cheap to draw
 REASON_WIDTH = 40  # characters per line of a stage's "no window" reason under its title
 REASON_LINES = 3
 # titles at the top edge, where matplotlib would put them: a given height spares it the
@@ -65,25 +68,11 @@ PANEL_TITLES: dict[str, str] = {
 }
 
 
-def _dots_xy(d: object) -> np.ndarray:
-    xy = np.asarray(getattr(d, "xy", d), dtype=float)
-    if xy.size == 0:
-        return np.zeros((0, 2))
-    if xy.ndim != 2 or xy.shape[1] != 2:
-        raise ResultError(f"report: frame dots must be (N, 2), got shape {xy.shape}")
-    return xy
-
-
 def _closed(c: npt.ArrayLike) -> np.ndarray:
     a = np.asarray(c, dtype=float)
     if a.ndim != 2 or a.shape[1] != 2 or len(a) < 3:
         raise ResultError(f"report: window corners must be (M ≥ 3, 2), got shape {a.shape}")
     return np.vstack([a, a[:1]])
-
-
-def _decimated(xy: np.ndarray, n_max: int = MAX_PLOTTED_DOTS) -> np.ndarray:
-    """Every k-th row so that at most ``n_max`` remain (an even, deterministic subsample)."""
-    return xy if len(xy) <= n_max else xy[:: -(-len(xy) // n_max)]
 
 
 def _reason(text: str) -> str:
@@ -158,7 +147,7 @@ def _residual_panel(
     corners = np.asarray(ref.corners, dtype=float)  # type: ignore[union-attr]
     spread: list[np.ndarray] = []
     for stage in ("ekf", "optimized"):
-        xy = _decimated(stage_dots.get(stage, np.zeros((0, 2))))
+        xy = stage_dots.get(stage, np.zeros((0, 2)))
         if not len(xy):
             continue
         pos, d = outline_residuals(xy, corners)
@@ -208,7 +197,7 @@ def build_report(
         p = np.asarray(getattr(estimate, stage))
         if p.shape != (n, 3):
             raise ResultError(f"report: {stage} poses must be ({n}, 3), got {p.shape}")
-    dots = dots_by_stage or {}
+    dots, truth_poses = plotted(dots_by_stage, truth_poses)
     shapes = shapes_by_stage or {}
     fig = Figure(figsize=FIGSIZE_IN, dpi=DPI)
     FigureCanvasAgg(fig)
@@ -217,7 +206,7 @@ def build_report(
     t0 = int(estimate.stamps_ns[0]) if n else 0
     t = (np.asarray(estimate.stamps_ns, dtype=np.int64) - t0) / 1e9
     truth_c = None if truth_corners is None else _closed(truth_corners)
-    stage_dots = {st: _dots_xy(dots[st]) if st in dots else np.zeros((0, 2)) for st in STAGES}
+    stage_dots = {st: dots.get(st, np.zeros((0, 2))) for st in STAGES}
 
     # Figure 11: a common extent for the three panels so they compare by eye
     lo, hi = _extent(estimate, stage_dots, shapes, truth_c)
@@ -225,7 +214,7 @@ def build_report(
     for col, stage in enumerate(STAGES):
         ax = fig.add_subplot(grid[0, 3 * col : 3 * col + 3])
         color = STAGE_COLORS[stage]
-        xy = _decimated(stage_dots[stage])
+        xy = stage_dots[stage]
         if len(xy):
             ax.scatter(
                 xy[:, 0], xy[:, 1], s=2, color=color, alpha=0.5, linewidths=0, label="frame dots"
