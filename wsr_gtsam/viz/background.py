@@ -63,14 +63,18 @@ def _plain_shape(shape: WindowShapeLike | str | None) -> ShapeSummary | str | No
     )
 
 
+_BLANK: list[Any] = []  # the report's empty figure, made during the warm-up
+
+
 def _warm_up() -> None:
-    """Import the report's modules and draw a tiny figure with text (fonts, caches)."""
+    """Import the report's modules, draw a tiny figure with text (fonts, caches) and make
+    the report's empty figure (its axes are a sixth of the drawing)."""
     import io
 
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    import wsr_gtsam.viz.report  # noqa: F401 (the import is the point)
+    from wsr_gtsam.viz.report import blank_report
 
     fig = Figure(figsize=(1.0, 1.0), dpi=50)
     FigureCanvasAgg(fig)
@@ -79,12 +83,14 @@ def _warm_up() -> None:
     ax.set_title("θ (rad)", fontsize=9)
     ax.legend(fontsize=7)
     fig.savefig(io.BytesIO(), format="png")
+    _BLANK.append(blank_report())
 
 
 def _render(path: str, args: dict[str, Any]) -> str:
     from wsr_gtsam.viz.report import render_report
 
-    return str(render_report(path, **args))
+    blank = _BLANK.pop() if _BLANK else None
+    return str(render_report(path, **args, blank=blank))
 
 
 class Pending:

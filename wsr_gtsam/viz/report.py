@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
+from matplotlib.axes import Axes
 
 # a bare Figure renders through Agg without pyplot: no display, no global backend switch
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -40,7 +41,14 @@ from wsr_gtsam.core.metrics import STAGES, WindowShapeLike, outline_residuals
 from wsr_gtsam.errors import ResultError
 from wsr_gtsam.viz.subsample import MAX_PLOTTED_DOTS, MAX_PLOTTED_TRUTH, plotted
 
-__all__ = ["MAX_PLOTTED_DOTS", "MAX_PLOTTED_TRUTH", "build_report", "plotted", "render_report"]
+__all__ = [
+    "MAX_PLOTTED_DOTS",
+    "MAX_PLOTTED_TRUTH",
+    "blank_report",
+    "build_report",
+    "plotted",
+    "render_report",
+]
 
 FIGSIZE_IN = (16.0, 10.0)
 DPI = 100
@@ -182,6 +190,21 @@ def _residual_panel(
         ax.legend(loc="upper right", fontsize=7, markerscale=3)
 
 
+def blank_report() -> tuple[Figure, list[Axes]]:
+    """The report's figure and its seven empty panels, (a)–(d) then Figures 12–14.
+
+    Creating the axes is about a sixth of drawing a report: the report process makes
+    them while it waits for its data (``build_report(..., blank=...)``)."""
+    fig = Figure(figsize=FIGSIZE_IN, dpi=DPI)
+    FigureCanvasAgg(fig)
+    # top: (a)–(c) three columns each, (d) three; bottom: Figures 12–14, four columns each
+    grid = fig.add_gridspec(2, 12, height_ratios=[1.5, 1.0], hspace=0.32, wspace=1.2)
+    axes = [fig.add_subplot(grid[0, 3 * col : 3 * col + 3]) for col in range(3)]
+    axes.append(fig.add_subplot(grid[0, 9:12]))
+    axes += [fig.add_subplot(grid[1, 4 * col : 4 * col + 4]) for col in range(3)]
+    return fig, axes
+
+
 def build_report(
     estimate: Estimate,
     *,
@@ -190,8 +213,10 @@ def build_report(
     truth_corners: npt.ArrayLike | None = None,
     truth_poses: tuple[npt.ArrayLike, npt.ArrayLike] | None = None,
     title: str | None = None,
+    blank: tuple[Figure, list[Axes]] | None = None,
 ) -> Figure:
-    """The report figure. ``dots_by_stage`` values are (N, 2) arrays or objects with ``.xy``."""
+    """The report figure. ``dots_by_stage`` values are (N, 2) arrays or objects with ``.xy``;
+    ``blank`` is an unused ``blank_report()`` to draw on (a new one by default)."""
     n = estimate.n_keyframes
     for stage in STAGES:
         p = np.asarray(getattr(estimate, stage))
@@ -199,10 +224,7 @@ def build_report(
             raise ResultError(f"report: {stage} poses must be ({n}, 3), got {p.shape}")
     dots, truth_poses = plotted(dots_by_stage, truth_poses)
     shapes = shapes_by_stage or {}
-    fig = Figure(figsize=FIGSIZE_IN, dpi=DPI)
-    FigureCanvasAgg(fig)
-    # top: (a)–(c) three columns each, (d) three; bottom: Figures 12–14, four columns each
-    grid = fig.add_gridspec(2, 12, height_ratios=[1.5, 1.0], hspace=0.32, wspace=1.2)
+    fig, axes = blank if blank is not None else blank_report()
     t0 = int(estimate.stamps_ns[0]) if n else 0
     t = (np.asarray(estimate.stamps_ns, dtype=np.int64) - t0) / 1e9
     truth_c = None if truth_corners is None else _closed(truth_corners)
@@ -212,7 +234,7 @@ def build_report(
     lo, hi = _extent(estimate, stage_dots, shapes, truth_c)
     pad = 0.08 * max(float(np.max(hi - lo)), 0.1)
     for col, stage in enumerate(STAGES):
-        ax = fig.add_subplot(grid[0, 3 * col : 3 * col + 3])
+        ax = axes[col]
         color = STAGE_COLORS[stage]
         xy = stage_dots[stage]
         if len(xy):
@@ -252,7 +274,7 @@ def build_report(
             ax.set_ylabel("y (m)")
         ax.grid(True, lw=0.3)
         ax.legend(loc="upper right", fontsize=7, markerscale=3)
-    _residual_panel(fig.add_subplot(grid[0, 9:12]), stage_dots, shapes, truth_c)
+    _residual_panel(axes[3], stage_dots, shapes, truth_c)
 
     # Figures 12–14: x, y, θ over time
     truth_t: np.ndarray | None = None
@@ -270,7 +292,7 @@ def build_report(
         ("θ (rad)", 2, "Fig. 14  heading"),
     ]
     for col, (ylabel, k, ttl) in enumerate(series):
-        ax = fig.add_subplot(grid[1, 4 * col : 4 * col + 4])
+        ax = axes[4 + col]
         for stage in STAGES:
             v = np.asarray(getattr(estimate, stage))[:, k]
             ax.plot(
@@ -310,8 +332,10 @@ def render_report(
     truth_corners: npt.ArrayLike | None = None,
     truth_poses: tuple[npt.ArrayLike, npt.ArrayLike] | None = None,
     title: str | None = None,
+    blank: tuple[Figure, list[Axes]] | None = None,
 ) -> Path:
-    """Write ``report.png`` (exactly ``REPORT_SIZE_PX``) and return its path."""
+    """Write ``report.png`` (exactly ``REPORT_SIZE_PX``) and return its path (``blank``:
+    as for ``build_report``)."""
     p = Path(path)
     fig = build_report(
         estimate,
@@ -320,6 +344,7 @@ def render_report(
         truth_corners=truth_corners,
         truth_poses=truth_poses,
         title=title,
+        blank=blank,
     )
     try:
         # no bbox_inches="tight": keep the size fixed
