@@ -13,6 +13,7 @@ import dataclasses
 import logging
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -41,6 +42,9 @@ Progress = Callable[[float], None]
 """Called with the fraction (0–1) of the log's time span consumed so far."""
 Stage = Callable[[str], None]
 """Called with the name of each step as it starts (``window graph``, ``writing``, ...)."""
+FIT_THREADS = 2
+"""Threads fitting the stages' windows side by side (measured, EKF and, with the paper
+preset, the optimised stage's Monte-Carlo fit)."""
 
 
 @dataclass
@@ -231,7 +235,8 @@ def solve_stages(
         stages = {s: StageResult(s, None, None, problem) for s in STAGES}
         timings["shape"] = time.perf_counter() - t
         return estimate, stages, window_graph, timings
-    for name in STAGES:
+
+    def fit(name: str) -> StageResult:
         sd = dots[name]
         try:
             if name == "optimized" and window_graph is not None:
@@ -242,10 +247,16 @@ def solve_stages(
                 )
             else:
                 shape = fit_window(sd.xy, config.shape, order=sd.dots.stamps_ns)
-            stages[name] = StageResult(name, sd, shape)
+            return StageResult(name, sd, shape)
         except EstimationError as exc:
             log.info("%s stage: no window: %s", name, exc)  # shown once, by the caller
-            stages[name] = StageResult(name, sd, None, str(exc))
+            return StageResult(name, sd, None, str(exc))
+
+    # The stages' fits are independent and deterministic: threads run them side by side
+    # (NumPy releases the GIL in its loops over the dots), each as it would run alone.
+    with ThreadPoolExecutor(max_workers=FIT_THREADS, thread_name_prefix="wsr-fit") as pool:
+        fits = {name: pool.submit(fit, name) for name in STAGES}
+        stages = {name: fits[name].result() for name in STAGES}
     same_start(stages)
     timings["shape"] = time.perf_counter() - t
     return estimate, stages, window_graph, timings
