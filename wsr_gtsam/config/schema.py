@@ -302,6 +302,15 @@ class WindowGraphConfig:
     # in classes of their own; off by default: it costs the harsh accuracy scenario
     # 0.6 mm of side where the bead's pinned shared σ term does better
     far_face_offset_inward: bool = False
+    # Adds to the reported σ of sides, corners and heading what a bias common to each
+    # edge's far dots (those on no F_j) does to the estimate, through the graph's own
+    # response to a shift of them (core/window/far_face_sigma.py): where the path can
+    # absorb such a bias (distance scale, curvature) nothing else shows it. Its RMS τ_j
+    # is the spread between the edge's far-face standoff classes beyond their noise,
+    # times far_face_bias_scale (dimensionless), in quadrature with far_face_bias_floor_m
+    # (m). Reported σ only: the estimate is unchanged. 0 scale and floor: off.
+    far_face_bias_scale: float = 1.0
+    far_face_bias_floor_m: float = 0.001
 
 
 @dataclass(frozen=True)

@@ -372,9 +372,13 @@ def build_graph(
     *,
     k0: int = 0,
     summary: Sequence[gtsam.NonlinearFactor] = (),
+    far: IntArray | None = None,
 ) -> gtsam.NonlinearFactorGraph:
     """One solve's graph, in this order: ``base`` (``fixed_factors``), the window prior, the
-    mount-rotation prior, the live ``summary`` of the old part, the window factors of k0 ≤ k < n."""
+    mount-rotation prior, the live ``summary`` of the old part, the window factors of k0 ≤ k < n.
+
+    ``far``: each dot's far class in place of ``far_face_classes`` (the priors stay
+    those of the F_jc that class uses; core/window/far_face_sigma.py adds its own)."""
     graph = gtsam.NonlinearFactorGraph(base)
     graph.push_back(window_prior_graph)
     if config.window.calibrate_mount_rotation:
@@ -385,7 +389,7 @@ def build_graph(
         graph.add(f)
     add_window_factors(
         graph, config, model, dots, edge_of, weights, sigma, odometry, n, grouped_factors(config),
-        k0=k0,
+        k0=k0, far=far,
     )  # fmt: skip
     return graph
 
@@ -634,8 +638,11 @@ def add_window_factors(
     n: int,
     grouped: bool,
     k0: int = 0,
+    far: IntArray | None = None,
 ) -> None:
     """The dot factors (IRLS ``weights``, σ ``rng_sigma`` per dot, m) of keyframes k0 ≤ k < n.
+
+    ``far``: each dot's far class (default ``far_face_classes``).
 
     ``grouped``: with the odometry edges in block factors (``add_keyframe_factors``);
     else separate dot factors (``add_dot_factors``), the odometry being elsewhere.
@@ -643,7 +650,8 @@ def add_window_factors(
     wc = config.window
     info = weights / rng_sigma**2
     rotation = wc.calibrate_mount_rotation
-    far = far_face_classes(dots, config, edge_of)
+    if far is None:
+        far = far_face_classes(dots, config, edge_of)
     if grouped:
         add_keyframe_factors(
             graph, model, dots, edge_of, info, odometry, n, wc.calibrate_mount, rotation,

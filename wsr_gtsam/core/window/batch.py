@@ -53,9 +53,16 @@ from wsr_gtsam.core.window.assemble import (
     signed_to_edges,
     window_prior,
 )
+from wsr_gtsam.core.window.far_face_sigma import (
+    FarFaceTerms,
+    far_face_tau,
+    far_face_terms,
+    far_members,
+)
 from wsr_gtsam.core.window.levenberg import levenberg_marquardt
 from wsr_gtsam.core.window.loops import measure_loops
 from wsr_gtsam.core.window.model import (
+    FAR_CLASSES,
     KEY_C,
     KEY_G,
     KEY_M,
@@ -393,6 +400,9 @@ def _result(
         alpha, d = model.lines(values)
         extra_cov, extra_side_var = propagate_edge_offsets(model.corners(values), alpha, d, edge_u)
         corners_cov = corners_cov + extra_cov
+    far_terms = _far_face_terms(run, values, edge_of, weights, r_final)
+    corners_cov = corners_cov + far_terms.corner_cov
+    extra_side_var = extra_side_var + far_terms.side_var
     if gyro is not None:
         bias = np.array([values.atVector(B(i))[0] for i in range(gyro.n_segments)])
         bias_std = np.array(
@@ -409,8 +419,9 @@ def _result(
         mount_rot = np.asarray(values.atVector(KEY_R), dtype=float)
         mount_rot_std = np.sqrt(np.diag(marginals.marginalCovariance(KEY_R)))
     shape = _shape(
-        model, values, marginals, corners_cov, r_final, edge_of, weights, sys2, extra_side_var
-    )
+        model, values, marginals, corners_cov, r_final, edge_of, weights, sys2, extra_side_var,
+        far_terms.heading_var,
+    )  # fmt: skip
     return WindowGraphResult(
         poses=poses,
         covariances=covs,
@@ -594,6 +605,41 @@ def _stage_ends(
     return [*ends, n]
 
 
+def _far_face_terms(
+    run: BatchSolve,
+    values: gtsam.Values,
+    edge_of: IntArray,
+    weights: FloatArray,
+    residual: FloatArray,
+) -> FarFaceTerms:
+    """What a bias common to each edge's far dots adds to the window's covariance
+    (``far_face_sigma``, docs/design.md "The window graph")."""
+    wc, dots, model = run.config.window, run.problem.dots, run.model
+    n_edges, N = model.n_edges, len(run.problem.key_stamps_ns)
+    cls = far_face_classes(dots, run.config, edge_of)
+    member = far_members(dots.range_m, edge_of, weights, cls, wc.far_side_m)
+    sigma = dot_sigmas(dots, run.config, edge_of, residual)
+    tau = far_face_tau(
+        dots.range_m, residual, member, weights / sigma**2, n_edges,
+        wc.far_face_bias_scale, wc.far_face_bias_floor_m,
+    )  # fmt: skip
+    used = np.zeros((n_edges, FAR_CLASSES), dtype=bool)
+    on = (cls >= 0) & (edge_of >= 0)
+    used[edge_of[on], cls[on]] = True
+
+    def build(far: IntArray) -> gtsam.NonlinearFactorGraph:
+        base, odo = run.stage_factors(N)
+        g = build_graph(
+            base, run.window_prior, run.config, model, dots, edge_of, weights, sigma, odo, N,
+            far=np.where(cls >= 0, cls, far),
+        )  # fmt: skip
+        return g
+
+    terms = far_face_terms(model, values, build, member, used, tau)
+    log.debug("far-face bias τ (mm) %s, side response %s", 1e3 * terms.tau_m, terms.response)
+    return terms
+
+
 def _shape(
     model: WindowModel,
     values: gtsam.Values,
@@ -604,11 +650,13 @@ def _shape(
     weights: FloatArray,
     systematic_var: float = 0.0,
     side_extra_var: FloatArray | None = None,
+    heading_extra_var: float = 0.0,
 ) -> WindowShape:
     """The solved window as a ``WindowShape`` (σ from the joint marginals + a systematic floor).
 
     ``side_extra_var`` (m², side j from corner j to j+1) adds the edges'
-    near/far disagreement (``systematic.edge_disagreement_sigma``).
+    near/far disagreement (``systematic.edge_disagreement_sigma``) and the far
+    faces' common biases (``far_face_sigma``); ``heading_extra_var`` (rad²) theirs.
     """
     corners = model.corners(values)
     inl = (edge_of >= 0) & (weights > 0.5)
@@ -625,7 +673,8 @@ def _shape(
         # heading of the longer side, in (−π/2, π/2]
         heading = w.theta() + (0.0 if order[1] == 0 else np.pi / 2)
         heading = float(wrap_angle(2 * heading) / 2)
-        heading_std = float(np.sqrt(marginals.marginalCovariance(KEY_W)[2, 2]))
+        heading_var = marginals.marginalCovariance(KEY_W)[2, 2] + heading_extra_var
+        heading_std = float(np.sqrt(heading_var))
         center = np.array([w.x(), w.y()])
     else:
         sides = np.linalg.norm(np.roll(corners, -1, axis=0) - corners, axis=1)
@@ -636,7 +685,8 @@ def _shape(
         center = corners.mean(axis=0)
         j, heading = longest_edge_heading(corners)
         # the longest edge's direction is its normal's α_j turned by π/2: the same σ
-        heading_std = float(np.sqrt(marginals.marginalCovariance(L(j))[0, 0]))
+        heading_var = marginals.marginalCovariance(L(j))[0, 0] + heading_extra_var
+        heading_std = float(np.sqrt(heading_var))
     return WindowShape(
         kind=model.kind,  # type: ignore[arg-type]
         corners=corners,
