@@ -305,12 +305,12 @@ class WindowGraphConfig:
     # Adds to the reported σ of sides, corners and heading what a bias common to each
     # edge's far dots (those on no F_j) does to the estimate, through the graph's own
     # response to a shift of them (core/window/far_face_sigma.py): where the path can
-    # absorb such a bias (distance scale, curvature) nothing else shows it. Its RMS τ_j
-    # is the spread between the edge's far-face standoff classes beyond their noise,
-    # times far_face_bias_scale (dimensionless), in quadrature with far_face_bias_floor_m
-    # (m). Reported σ only: the estimate is unchanged. 0 scale and floor: off.
+    # absorb such a bias (distance scale, curvature) nothing else shows it. Its RMS is
+    # the spread between the edge's far-face standoff classes beyond their noise, in
+    # quadrature with the RMS of a bias anywhere from scan.bead_height_m inside the face
+    # to scan.top_edge_m outside it, times this calibration (dimensionless; 1: none,
+    # 0: off). Reported σ only: the estimate is unchanged.
     far_face_bias_scale: float = 1.0
-    far_face_bias_floor_m: float = 0.001
 
 
 @dataclass(frozen=True)

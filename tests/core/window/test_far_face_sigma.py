@@ -12,11 +12,11 @@ from wsr_gtsam.config import default_config
 from wsr_gtsam.core.metrics import corner_errors
 from wsr_gtsam.core.window import batch as wb
 from wsr_gtsam.core.window import problem as wp
-from wsr_gtsam.core.window.far_face_sigma import far_face_tau, far_members
+from wsr_gtsam.core.window.far_face_sigma import far_face_tau, far_members, profile_bias_rms
 
 
 def test_tau_is_the_spread_between_standoff_classes_beyond_their_noise() -> None:
-    """Two classes 10 mm apart (±5 mm about their mean): τ̂ = 5 mm; one class: the floor."""
+    """Two classes 10 mm apart (±5 mm about their mean): τ̂ = 5 mm; one class: the profile's."""
     rng = np.random.default_rng(0)
     n = 400
     range_m = np.r_[np.full(n, 1.1), np.full(n, 1.5)]
@@ -26,11 +26,21 @@ def test_tau_is_the_spread_between_standoff_classes_beyond_their_noise() -> None
     tau = far_face_tau(range_m, residual, member, info, 2, 1.0, 0.0)
     assert tau[0] == pytest.approx(0.005, abs=3e-4)
     assert tau[1] == 0.0  # an edge without far dots has no shift
-    one = far_face_tau(range_m[:n], residual[:n], member[:n], info[:n], 1, 1.0, 0.001)
-    assert one[0] == pytest.approx(0.001)
+    one = far_face_tau(range_m[:n], residual[:n], member[:n], info[:n], 1, 1.0, 0.003)
+    assert one[0] == pytest.approx(0.003)
+    both = far_face_tau(range_m, residual, member, info, 1, 1.0, 0.003)
+    assert both[0] == pytest.approx(np.hypot(tau[0], 0.003))
     assert far_face_tau(range_m, residual, member, info, 1, 2.0, 0.0)[0] == pytest.approx(
         2 * tau[0]
     )
+
+
+def test_profile_bias_rms_is_that_of_a_uniform_range_about_the_face() -> None:
+    assert profile_bias_rms(0.006, 0.0) == pytest.approx(0.006 / np.sqrt(3))
+    assert profile_bias_rms(0.005, 0.005) == pytest.approx(0.005 / np.sqrt(3))
+    x = np.linspace(-0.008, 0.010, 200001)
+    assert profile_bias_rms(0.010, 0.008) == pytest.approx(np.sqrt(np.mean(x**2)), rel=1e-4)
+    assert profile_bias_rms(0.0, 0.0) == 0.0
 
 
 def test_far_members_skip_near_dots_offsets_and_thin_edges() -> None:
@@ -57,17 +67,15 @@ def _biased(bias_m: float) -> tuple[wp.WindowProblem, Synth]:
 def test_a_far_bias_the_path_absorbs_is_covered_by_the_reported_sigma() -> None:
     """All far dots 6 mm outward: the distance scale takes part of it, so near and far dots
     agree on a window several mm too large. The graph's marginals alone claim about a
-    millimetre; with the far faces' common bias of a known size (the floor, here the
-    size of the bias) in the σ, the error is within 2σ."""
+    millimetre; with the far faces' common bias in the σ (here the profile's bound, a
+    bevel's 10 mm out to a bead's 8 mm in: 5.3 mm RMS), the error is within 2σ."""
     problem, s = _biased(0.006)
     base = default_config()
     off = dataclasses.replace(
         base,
-        window=dataclasses.replace(base.window, far_face_bias_scale=0.0, far_face_bias_floor_m=0.0),
+        window=dataclasses.replace(base.window, far_face_bias_scale=0.0),
     )
-    on = dataclasses.replace(
-        base, window=dataclasses.replace(base.window, far_face_bias_floor_m=0.006)
-    )
+    on = base
     r_off = wb.solve_window_graph(problem, off)
     r_on = wb.solve_window_graph(problem, on)
     err_off, _ = corner_errors(r_off.shape, s.corners)

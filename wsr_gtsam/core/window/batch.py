@@ -58,6 +58,7 @@ from wsr_gtsam.core.window.far_face_sigma import (
     far_face_tau,
     far_face_terms,
     far_members,
+    profile_bias_rms,
 )
 from wsr_gtsam.core.window.levenberg import levenberg_marquardt
 from wsr_gtsam.core.window.loops import measure_loops
@@ -621,7 +622,8 @@ def _far_face_terms(
     sigma = dot_sigmas(dots, run.config, edge_of, residual)
     tau = far_face_tau(
         dots.range_m, residual, member, weights / sigma**2, n_edges,
-        wc.far_face_bias_scale, wc.far_face_bias_floor_m,
+        wc.far_face_bias_scale,
+        profile_bias_rms(run.config.scan.top_edge_m, run.config.scan.bead_height_m),
     )  # fmt: skip
     used = np.zeros((n_edges, FAR_CLASSES), dtype=bool)
     on = (cls >= 0) & (edge_of >= 0)

@@ -14,13 +14,15 @@ pin β (near dots and odometry that fix the width on their own) T is small; wher
 the far faces are the only route it is about one. The reported window is the
 solve's; its covariance gains ``T diag(τ²) Tᵀ`` for a far-face bias of RMS τ_j.
 
-τ_j comes from the data (``far_face_tau``): the far dots of one edge are seen
-from many standoffs, and a bias set by the ray geometry moves with the standoff.
-The spread of the standoff classes' mean residuals, beyond their statistical
-spread, measures how large such biases are on this frame; the common part the
-graph cannot separate is taken to be of the same size (empirical Bayes), times a
-calibration ``window.far_face_bias_scale``, with ``window.far_face_bias_floor_m``
-where an edge has too few classes to show a spread.
+τ_j has two parts (``far_face_tau``). From the data: the far dots of one edge
+are seen from several standoffs, and a bias set by the ray geometry moves with
+the standoff; the spread of the standoff classes' mean residuals beyond their
+statistical spread measures how large such biases are on this frame. From the
+profile: a far face's point may lie anywhere from a bead's height inside the
+face (``scan.bead_height_m``) to a bevel's outside it (``scan.top_edge_m``),
+and nothing in the data says where for the edge as a whole: the RMS of that
+uniform range (``profile_bias_rms``). τ_j is their quadrature sum, times the
+calibration ``window.far_face_bias_scale`` (1 by default, i.e. none).
 """
 
 from __future__ import annotations
@@ -79,6 +81,17 @@ def far_members(
     return np.asarray(out, dtype=np.int64)
 
 
+def profile_bias_rms(outward_m: float, inward_m: float) -> float:
+    """RMS (m) about the face of a bias uniform from ``inward_m`` inside to ``outward_m`` outside.
+
+    ∫ x² dx / (a + b) over [−b, a] = (a³ + b³) / (3 (a + b)).
+    """
+    a, b = max(float(outward_m), 0.0), max(float(inward_m), 0.0)
+    if a + b <= 0.0:
+        return 0.0
+    return float(np.sqrt((a**3 + b**3) / (3.0 * (a + b))))
+
+
 def far_face_tau(
     range_m: FloatArray,
     residual_m: FloatArray,
@@ -86,16 +99,18 @@ def far_face_tau(
     info: FloatArray,
     n_edges: int,
     scale: float,
-    floor_m: float,
+    profile_m: float,
 ) -> FloatArray:
-    """RMS (m) of a bias common to each edge's far dots, from their standoff classes' spread.
+    """RMS (m) of a bias common to each edge's far dots: their standoff classes' spread and
+    the profile's bound.
 
     The ``member`` dots of edge j (``far_members``) fall in standoff classes of
     ``FAR_CLASS_M`` of range. Class c's information-weighted mean residual m_c
     (m, + outward; ``info`` = w/σ², 1/m²) has statistical variance 1/I_c. With
     class weights I_c, the between-class variance beyond the statistical one is
     τ̂² = Σ I_c (m_c − m̄)² / Σ I_c − (K − 1)/Σ I_c over the K classes (≥ 0). The
-    edge's τ_j is ``hypot(scale·τ̂, floor_m)``; 0 for an edge without members.
+    edge's τ_j is ``scale·hypot(τ̂, profile_m)`` (``profile_bias_rms``); 0 for an
+    edge without members.
     """
     r = np.asarray(residual_m, dtype=float)
     cls = np.floor(np.asarray(range_m, dtype=float) / FAR_CLASS_M).astype(np.int64)
@@ -117,7 +132,7 @@ def far_face_tau(
             m, w = np.array(means), np.array(infos)
             mbar = float(np.sum(w * m) / w.sum())
             spread2 = float(np.sum(w * (m - mbar) ** 2) / w.sum() - (len(m) - 1) / w.sum())
-        out[j] = float(np.hypot(scale * np.sqrt(max(spread2, 0.0)), floor_m))
+        out[j] = scale * float(np.hypot(np.sqrt(max(spread2, 0.0)), profile_m))
     return out
 
 
