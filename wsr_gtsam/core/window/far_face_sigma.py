@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
+from wsr_gtsam.core.geometry import wrap_angle
 from wsr_gtsam.core.window.model import (
     FAR_CLASS_M,
     KEY_W,
@@ -154,12 +155,12 @@ def _window_keys(model: WindowModel) -> list[int]:
     return keys
 
 
-def _heading(model: WindowModel, values: gtsam.Values, corners: FloatArray) -> float:
+def _heading(model: WindowModel, values: gtsam.Values, j: int) -> float:
+    """The reported heading's angle (rad): the rectangle's, else edge j's normal (the longest)."""
     if isinstance(model, RectangleModel):
         return float(values.atPose2(KEY_W).theta())
     alpha, _ = model.lines(values)
-    side = np.linalg.norm(np.roll(corners, -1, axis=0) - corners, axis=1)
-    return float(alpha[int(np.argmax(side))])
+    return float(alpha[j])
 
 
 def _shifted(
@@ -222,7 +223,8 @@ def far_face_terms(
     nw = sum(dims)
     T = P[:nw, nw:] @ np.linalg.inv(P[nw:, nw:])  # window per unit β
     side0 = np.linalg.norm(np.roll(corners0, -1, axis=0) - corners0, axis=1)
-    h0 = _heading(model, values, corners0)
+    j_long = int(np.argmax(side0))  # the reported heading's edge (batch: longest_edge_heading)
+    h0 = _heading(model, values, j_long)
     dc = np.zeros((len(effects), len(corners0), 2))
     ds = np.zeros((len(effects), m))
     dh = np.zeros(len(effects))
@@ -232,7 +234,7 @@ def far_face_terms(
         c = model.corners(v)
         dc[i] = (c - corners0) / step
         ds[i] = (np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1) - side0) / step
-        dh[i] = (_heading(model, v, c) - h0) / step
+        dh[i] = float(wrap_angle(_heading(model, v, j_long) - h0)) / step
     tau = np.array([tau_m[j] for j in effects])
     response = np.zeros((m, m))
     response[:, effects] = ds.T
