@@ -302,6 +302,15 @@ class WindowGraphConfig:
     # in classes of their own; off by default: it costs the harsh accuracy scenario
     # 0.6 mm of side where the bead's pinned shared σ term does better
     far_face_offset_inward: bool = False
+    # Adds to the reported σ of sides, corners and heading what a bias common to each
+    # edge's far dots (those on no F_j) does to the estimate, through the graph's own
+    # response to a shift of them (core/window/far_face_sigma.py): where the path can
+    # absorb such a bias (distance scale, curvature) nothing else shows it. Its RMS is
+    # the spread between the edge's far-face standoff classes beyond their noise, in
+    # quadrature with the RMS of a bias anywhere from scan.bead_height_m inside the face
+    # to scan.top_edge_m outside it, times this calibration (dimensionless; 1: none,
+    # 0: off). Reported σ only: the estimate is unchanged.
+    far_face_bias_scale: float = 1.0
 
 
 @dataclass(frozen=True)
