@@ -49,17 +49,34 @@ class Alignment:
 
 
 def normals(points: FloatArray, radius_m: float = 0.03, min_neighbours: int = 4) -> FloatArray:
-    """Unit normal of the local line through each point (PCA of its neighbours); NaN if too few."""
-    tree = cKDTree(points)
+    """Unit normal of the local line through each point (PCA of its neighbours); NaN if too few.
+
+    A point's neighbours are the points within ``radius_m``, itself included;
+    every neighbourhood's scatter matrix is summed from the pairs at once and
+    all are decomposed in one batched ``eigh``.
+    """
+    n = len(points)
     out = np.full_like(points, np.nan)
-    for i, nb in enumerate(tree.query_ball_point(points, radius_m)):
-        if len(nb) < min_neighbours:
-            continue
-        q = points[nb] - points[nb].mean(axis=0)
-        lam, vec = np.linalg.eigh(q.T @ q)
-        if lam[1] <= 0 or lam[0] > 0.1 * lam[1]:
-            continue  # not a line here (a corner or scatter)
-        out[i] = vec[:, 0]
+    if n == 0:
+        return out
+    pairs = cKDTree(points).query_pairs(radius_m, output_type="ndarray")
+    own = np.arange(n)
+    centre = np.concatenate([own, pairs[:, 0], pairs[:, 1]])
+    member = np.concatenate([own, pairs[:, 1], pairs[:, 0]])
+    size = np.bincount(centre, minlength=n)
+    mean = (
+        np.stack([np.bincount(centre, points[member, d], minlength=n) for d in range(2)], axis=1)
+        / size[:, None]
+    )
+    q = points[member] - mean[centre]
+    sxx, sxy, syy = (
+        np.bincount(centre, w, minlength=n) for w in (q[:, 0] ** 2, q[:, 0] * q[:, 1], q[:, 1] ** 2)
+    )
+    scatter = np.stack([np.stack([sxx, sxy], axis=1), np.stack([sxy, syy], axis=1)], axis=1)
+    ok = size >= min_neighbours
+    lam, vec = np.linalg.eigh(scatter[ok])
+    line = (lam[:, 1] > 0) & (lam[:, 0] <= 0.1 * lam[:, 1])  # else a corner or scatter
+    out[np.flatnonzero(ok)[line]] = vec[line, :, 0]
     return out
 
 
@@ -141,7 +158,7 @@ def local_cloud(problem: WindowProblem, k: int, radius_m: float) -> FloatArray:
     sel = np.isin(dots.key, near)
     if not np.any(sel):
         return np.zeros((0, 2))
-    world = dots.world(poses)[sel]
+    world = compose_points(poses[dots.key[sel]], dots.offset[sel])  # dots.world, these only
     return to_local(poses[k], world)
 
 
