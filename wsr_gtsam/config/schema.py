@@ -302,6 +302,14 @@ class WindowGraphConfig:
     # in classes of their own; off by default: it costs the harsh accuracy scenario
     # 0.6 mm of side where the bead's pinned shared σ term does better
     far_face_offset_inward: bool = False
+    # Levenberg–Marquardt of the batch stops once an accepted step moves no variable by
+    # more than this (its tangent unit: m, rad, m⁻¹, rad/s; 0: GTSAM's error
+    # tolerances only): the answer has stopped changing at that level, and the
+    # linearisation that would only confirm it is saved (core/window/levenberg.py).
+    # lm_step_tol: the last stage's rounds; stage_lm_step_tol: the stages before it,
+    # which only bring the new keyframes near the answer.
+    lm_step_tol: float = 1e-5
+    stage_lm_step_tol: float = 1e-4
 
 
 @dataclass(frozen=True)

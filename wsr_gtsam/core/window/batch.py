@@ -309,7 +309,8 @@ def _solve_stage(
         graph = run.round_graph(base, odo_terms, edge_of, weights, sigma, n)
         # GTSAM's LM, driven from Python: its Python factors then see these values
         # without a copy of the whole drive per call (levenberg.py)
-        values, its = levenberg_marquardt(graph, values, params)
+        step_tol = wc.lm_step_tol if final else wc.stage_lm_step_tol
+        values, its = levenberg_marquardt(graph, values, params, step_tol)
         iterations += its
         changed = int(np.sum(prev_edge != edge_of)) if prev_edge is not None else len(dots)
         prev_edge = edge_of
@@ -373,7 +374,7 @@ def _result(
     stats.per_edge = [int(np.sum(edge_of == j)) for j in range(model.n_edges)]
 
     marginals = gtsam.Marginals(graph, values)
-    covs = np.array([marginals.marginalCovariance(X(k)) for k in range(N)])
+    covs = pose_covariances(marginals, N)
     # Range and mount biases do not average out over dots: a floor in quadrature
     # on every side and corner coordinate keeps the reported σ honest.
     sys2 = wc.systematic_sigma_m**2
@@ -440,6 +441,22 @@ def _result(
             "loops": len(run.problem.loops),
         },
     )
+
+
+def pose_covariances(marginals: gtsam.Marginals, n: int, chunk: int = 16) -> FloatArray:
+    """Marginal covariances (n, 3, 3) of keyframes 0 … n−1 (Pose2 tangent).
+
+    Asked ``chunk`` consecutive keyframes at a time (one joint marginal each):
+    a single keyframe's query walks the Bayes tree to its root, so asking each
+    alone costs a walk per keyframe; the joint of neighbours shares one.
+    """
+    out = np.empty((n, 3, 3))
+    for a in range(0, n, chunk):
+        keys = [X(k) for k in range(a, min(a + chunk, n))]
+        joint = marginals.jointMarginalCovariance(gtsam.KeyVector(keys))
+        for i, q in enumerate(keys):
+            out[a + i] = joint.at(q, q)
+    return out
 
 
 def _far_offsets_in(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> dict[int, float]:

@@ -11,6 +11,11 @@ Python on Python-owned ``Values``, which the binding passes without a copy.
 The settings (initial ``λ``, its factor and bounds, the error tolerances,
 the iteration limit) are those of the ``gtsam.LevenbergMarquardtParams``
 given, with a fixed ``λ`` factor and no diagonal damping (GTSAM's defaults).
+One stopping rule is added (``step_tol``): the solve ends after an accepted
+step whose size ``s`` (its largest entry) predicts a next step
+``s² / _STEP_SCALE`` of at most ``step_tol``: the answer has stopped changing
+at that level. This saves the last linearisation, which GTSAM's error
+tolerances need only to see that the error stopped falling.
 """
 
 from __future__ import annotations
@@ -21,15 +26,22 @@ import gtsam
 import numpy as np
 
 _MIN_MODEL_FIDELITY = 1e-3  # GTSAM's LevenbergMarquardtParams.minModelFidelity
+# Near the minimum the next step after one of size s is at most about s² / _STEP_SCALE
+# (Gauss–Newton's quadratic convergence; the window graph's steps keep well inside
+# this scale, m: docs/design.md, "Stopping the window graph's LM")
+_STEP_SCALE = 0.1
 
 
 def levenberg_marquardt(
     graph: gtsam.NonlinearFactorGraph,
     initial: gtsam.Values,
     params: gtsam.LevenbergMarquardtParams,
+    step_tol: float = 0.0,
 ) -> tuple[gtsam.Values, int]:
     """Minimise ``graph`` from ``initial`` as GTSAM's LM does; the solution and its iterations.
 
+    ``step_tol`` (each variable's tangent unit: m, rad, m⁻¹ …; 0: off): stop
+    once the next step is predicted to be at most this (module doc).
     Raises what GTSAM's linear solve raises when even the largest ``λ``
     leaves the system indeterminate.
     """
@@ -50,13 +62,14 @@ def levenberg_marquardt(
     iterations = 0
     if error <= err_tol:
         return values, 0
+    zero = gtsam.VectorValues()
+    for q, d in dims:
+        zero.insert(q, np.zeros(d))
     while True:
         before = error
         linear = graph.linearize(values)
-        zero = gtsam.VectorValues()
-        for q, d in dims:
-            zero.insert(q, np.zeros(d))
         old_linear = linear.error(zero)
+        small = False
         while True:  # raise λ until a step makes progress
             damped = gtsam.GaussianFactorGraph()
             damped.push_back(linear)
@@ -80,6 +93,8 @@ def levenberg_marquardt(
                     else:
                         stop = True  # the model cannot improve: no larger λ will
             if accepted:
+                step = float(np.max(np.abs(delta.vector())))
+                small = bool(step_tol > 0 and step**2 / _STEP_SCALE <= step_tol)
                 values, error = new_values, new_error
                 lam = max(lam_lo, lam / factor)
                 iterations += 1
@@ -95,6 +110,7 @@ def levenberg_marquardt(
         decrease = before - error
         if (
             iterations >= params.getMaxIterations()
+            or small
             or error <= err_tol
             or (rel_tol and decrease / before <= rel_tol)
             or decrease <= abs_tol

@@ -128,6 +128,7 @@ class FixedLagStages:
         cfg = run.config.window
         self.block = max(int(cfg.factor_block_keyframes), 1)
         self.tol_m = float(cfg.stage_reassociate_m)
+        self.step_tol = float(cfg.stage_lm_step_tol)
         self.mount = cfg.calibrate_mount
         self.rotation = cfg.calibrate_mount_rotation
         N = len(run.problem.key_stamps_ns)
@@ -177,7 +178,7 @@ class FixedLagStages:
         active = gtsam.Values()
         for q in graph.keyVector():
             copy_value(active, values, int(q))
-        solved, its = levenberg_marquardt(graph, active, params)
+        solved, its = levenberg_marquardt(graph, active, params, self.step_tol)
         values.update(solved)
         for k in range(self.k0, n):
             p = values.atPose2(X(k))
