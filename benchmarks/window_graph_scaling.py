@@ -16,6 +16,7 @@ The fitted exponent is the slope of log time against log keyframes (least
 squares over the sizes run).
 
     .venv/bin/python -m benchmarks.window_graph_scaling [--laps 3,10,30] [--repeats 3]
+        [--before REF] [--modes "fixed lag (150)"] [--log-dir DIR]
 
 prints Markdown and writes ``benchmarks/results/window_graph_scaling.md``.
 """
@@ -146,15 +147,26 @@ def main() -> None:
     ap.add_argument(
         "--before", default="8d8fe12", help="git ref of the code before (run exported); '' none"
     )
+    ap.add_argument(
+        "--modes", default=",".join(MODES), help="this code's stagings to run (comma list)"
+    )
+    ap.add_argument("--log-dir", default="", help="read (or keep) the simulated logs here")
     a = ap.parse_args()
     base = preset("default")
     laps_list = [int(x) for x in a.laps.split(",") if x]
-    modes = ([f"before ({a.before})"] if a.before else []) + list(MODES)
+    chosen = [m for m in a.modes.split(",") if m]
+    unknown = [m for m in chosen if m not in MODES]
+    if unknown:
+        ap.error(f"unknown --modes {unknown}: choose among {list(MODES)}")
+    modes = ([f"before ({a.before})"] if a.before else []) + chosen
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         problems: dict[int, WindowProblem] = {}
         for laps in laps_list:
-            problems[laps] = problem_of_log(make_log(tmp / f"l{laps}.mcap", laps, a.seed), base)
+            log = Path(a.log_dir) / f"laps{laps}_seed{a.seed}.mcap" if a.log_dir else None
+            if log is None or not log.is_file():
+                log = make_log(log or tmp / f"l{laps}.mcap", laps, a.seed)
+            problems[laps] = problem_of_log(log, base)
             with (tmp / f"p{laps}.pkl").open("wb") as f:
                 pickle.dump(problems[laps], f)
         code = before_runner(a.before, tmp) if a.before else None
@@ -224,7 +236,7 @@ def _report(rows: list[dict[str, object]], seed: int) -> str:
         f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS', 'unset')}. "
         f"Simulated paper-window logs (seed {seed}, 30 Hz odometry, 10 Hz scans), "
         "`default` preset; `solve_window_graph` on the problem `wsr optimize` builds: the code "
-        "before (its commit exported, in a subprocess) and this code's two stagings in this "
+        "before (its commit exported, in a subprocess) and this code's stagings in this "
         "process, every size and staging once per round (the order "
         "alternating), medians of the rounds "
         "(`python -m benchmarks.window_graph_scaling`). Δ: the answer's largest gap to the "

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import gtsam
 import numpy as np
 import pytest
 
@@ -13,6 +14,7 @@ from wsr_gtsam.core.dots import interpolate_poses
 from wsr_gtsam.core.metrics import corner_errors
 from wsr_gtsam.core.window import batch as wb
 from wsr_gtsam.core.window import problem as wp
+from wsr_gtsam.core.window.model import X
 from wsr_gtsam.errors import EstimationError
 
 
@@ -187,3 +189,36 @@ def test_a_window_whose_edge_ran_beyond_the_first_gate_is_refused() -> None:
     wb._check_drift(initial, wb._edge_lengths(square + 0.05), 0.10)  # a shift is no drift
     with pytest.raises(EstimationError, match=r"edge 0 went from 1\.000 m to 1\.150 m"):
         wb._check_drift(initial, final, 0.10)
+
+
+def test_pose_covariances_in_chunks_are_the_single_marginals() -> None:
+    """``pose_covariances``: joint marginals of neighbours give each keyframe's own block."""
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    rng = np.random.default_rng(4)
+    n = 37
+    graph.add(
+        gtsam.PriorFactorPose2(X(0), gtsam.Pose2(), gtsam.noiseModel.Isotropic.Sigma(3, 0.01))
+    )
+    for k in range(n):
+        values.insert(X(k), gtsam.Pose2(0.1 * k, 0.0, 0.02 * k))
+    for k in range(n - 1):
+        step = gtsam.Pose2(0.1, 0.0, 0.02)
+        sig = rng.uniform(0.005, 0.02, 3)
+        graph.add(
+            gtsam.BetweenFactorPose2(X(k), X(k + 1), step, gtsam.noiseModel.Diagonal.Sigmas(sig))
+        )
+    graph.add(
+        gtsam.BetweenFactorPose2(
+            X(0),
+            X(n - 1),
+            values.atPose2(X(0)).between(values.atPose2(X(n - 1))),
+            gtsam.noiseModel.Isotropic.Sigma(3, 0.01),
+        )
+    )
+    marginals = gtsam.Marginals(graph, values)
+    want = np.array([marginals.marginalCovariance(X(k)) for k in range(n)])
+    for chunk in (1, 5, 16, 64):
+        np.testing.assert_allclose(
+            wb.pose_covariances(marginals, n, chunk), want, rtol=1e-9, atol=1e-15
+        )

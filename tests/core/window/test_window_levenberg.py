@@ -61,3 +61,28 @@ def test_a_variable_no_factor_names_is_held_and_the_rest_solved() -> None:
     assert iterations >= 1
     assert got.atPose2(x).equals(gtsam.Pose2(1, 2, 0.3), 1e-6)
     assert got.atVector(f)[0] == pytest.approx(0.004, abs=1e-12)
+
+
+def test_the_step_tolerance_saves_the_confirming_iteration_within_its_bound() -> None:
+    """``step_tol``: fewer linearisations, the answer within the tolerance of the full solve."""
+    lap = synth(laps=1, seed=2)
+    problem = problem_of(lap)
+    cfg = default_config()
+    run, values, poses = wb.prepare_batch(problem, cfg, "rectangle", lap.corners + 0.01)
+    n = len(poses)
+    wa.extend_bias_segments(values, run.gyro, n)
+    wa.extend_keyframes(values, poses, run.edges, run.gyro, n, n)
+    edge_of, weights, sigma = wb._associate_stage(run, values, poses, n, 0.1, problem.dots.key < n)
+    base, odometry = run.stage_factors(n)
+    graph = run.round_graph(base, odometry, edge_of, weights, sigma, n)
+    params = wa.lm_params(30, 1e-12)
+    full, its_full = levenberg_marquardt(graph, values, params)
+    tol = 1e-5
+    got, its = levenberg_marquardt(graph, values, params, tol)
+    assert 1 <= its < its_full
+    gap = np.abs(poses_of(got, n) - poses_of(full, n)).max()
+    assert gap <= tol
+    np.testing.assert_allclose(got.atVector(KEY_S), full.atVector(KEY_S), atol=tol)
+    # off (0) is GTSAM's rule alone
+    same, its0 = levenberg_marquardt(graph, values, params, 0.0)
+    assert its0 == its_full and graph.error(same) == graph.error(full)

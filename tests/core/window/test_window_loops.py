@@ -116,3 +116,30 @@ def test_loops_feed_the_window_graph(three_laps: tuple) -> None:
     )  # fmt: skip
     sides, rms = corner_errors(res.shape, s.corners)
     assert max(abs(x) for x in sides) < 0.003 and rms < 0.005
+
+
+def _normals_one_by_one(points: np.ndarray, radius_m: float = 0.03, k_min: int = 4) -> np.ndarray:
+    """The per-point PCA ``normals`` computes all at once (its definition)."""
+    from scipy.spatial import cKDTree
+
+    out = np.full_like(points, np.nan)
+    for i, nb in enumerate(cKDTree(points).query_ball_point(points, radius_m)):
+        if len(nb) < k_min:
+            continue
+        q = points[nb] - points[nb].mean(axis=0)
+        lam, vec = np.linalg.eigh(q.T @ q)
+        if lam[1] > 0 and lam[0] <= 0.1 * lam[1]:
+            out[i] = vec[:, 0]
+    return out
+
+
+def test_normals_are_the_per_point_pca() -> None:
+    """Lines, a corner and lone points: the same normals (up to sign) and the same NaNs."""
+    rng = np.random.default_rng(7)
+    pts = np.vstack([_corner_cloud(rng, 150), rng.uniform(2.0, 3.0, (5, 2))])
+    got, want = fl.normals(pts), _normals_one_by_one(pts)
+    assert np.array_equal(np.isnan(got), np.isnan(want))
+    ok = ~np.isnan(want[:, 0])
+    assert ok.sum() > 200 and (~ok).sum() >= 5
+    np.testing.assert_allclose(np.abs(np.sum(got[ok] * want[ok], axis=1)), 1.0, atol=1e-9)
+    assert fl.normals(np.zeros((0, 2))).shape == (0, 2)
