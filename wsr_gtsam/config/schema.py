@@ -311,10 +311,11 @@ class WindowGraphConfig:
     # to scan.top_edge_m outside it, times this calibration (dimensionless; 1: none,
     # 0: off). Reported σ only: the estimate is unchanged.
     far_face_bias_scale: float = 1.0
-    # Levenberg–Marquardt of the batch stops once an accepted step moves no variable by
-    # more than this (its tangent unit: m, rad, m⁻¹, rad/s; 0: GTSAM's error
-    # tolerances only): the answer has stopped changing at that level, and the
-    # linearisation that would only confirm it is saved (core/window/levenberg.py).
+    # Levenberg–Marquardt of the batch stops once the next step, predicted from the
+    # last accepted one, moves no variable by more than this (its tangent unit: m, rad,
+    # m⁻¹, rad/s; 0: GTSAM's error tolerances only): the answer has stopped changing
+    # at that level, and the linearisation that would only confirm it is saved
+    # (core/window/levenberg.py).
     # lm_step_tol: the last stage's rounds; stage_lm_step_tol: the stages before it,
     # which only bring the new keyframes near the answer.
     lm_step_tol: float = 1e-5
