@@ -133,3 +133,46 @@ def test_a_far_point_is_bounded_by_a_top_width_only_where_its_rays_can_miss_the_
     tilted = ScanConfig(blind_tilt_rad=0.0087)  # 17 mm of the face lost to tilt at 2 m
     assert _blind_bound(far, origin, step, 0.04, tilted) == cfg.top_width_max_m
     assert _blind_bound(far, None, step, top, cfg) == 0.0  # no laser position: no geometry
+
+
+def _far_pair(lateral_band_m: float, lateral_below_m: float):  # type: ignore[no-untyped-def]
+    """A far side of two adjacent rays: one in the band at 12 mm, its steeper neighbour just
+    below the band (1 mm), laser at 0.17 m; base_link (m)."""
+    from wsr_gtsam.core.scan import ScanPoints
+
+    xyz = np.array([[0.0, lateral_band_m, 0.012], [0.0, lateral_below_m, 0.001]])
+    return ScanPoints(
+        xyz=xyz,
+        stamps_ns=np.arange(2, dtype=np.int64),
+        ray_index=np.array([10, 11], dtype=np.int64),
+        scan_stamp_ns=0,
+        n_rays=2,
+        origin_m=np.array([0.0, 0.0, 0.17]),
+        angle_step_rad=float(np.deg2rad(0.5)),
+    )
+
+
+def test_a_far_ray_on_the_top_gives_way_to_its_neighbour_on_the_face() -> None:
+    """A bracket's roll lowers a far face's heights by lateral × roll (2 m × 6 mrad: 12 mm),
+    so a ray that cleared the top edge and landed on the top 35 mm outward reads as a face
+    point well below the near side's top. Its steeper neighbour met the face just below the
+    band, 35 mm nearer: beyond the pair's noise, so the two are not on one vertical face and
+    the neighbour is the face. Within the noise (5 mm) the band point stays."""
+    top = 0.03  # the near side's top
+    cfg = ScanConfig()
+    off = ScanConfig(top_landed_sigmas=float("inf"))  # the rule off: the band point is kept
+    for lateral_band, cfg_, expect in (
+        (2.035, cfg, 2.0),
+        (2.035, off, 2.035),
+        (2.005, cfg, 2.005),
+    ):
+        pts = _far_pair(lateral_band, 2.0)
+        face = frame_face_points(pts, cfg_, top)
+        ref = frame_face_points_reference(pts, cfg_, top)
+        np.testing.assert_array_equal(ref.xyz, face.xyz)
+        np.testing.assert_array_equal(ref.bias_m, face.bias_m)
+        assert face.face_y_m[LEFT] == pytest.approx(expect)
+        assert len(face) == 1 and face.y[0] == pytest.approx(expect)
+    # the neighbour taken is low on the face: it carries the bead zone's bound
+    face = frame_face_points(_far_pair(2.035, 2.0), cfg, top)
+    assert face.bias_m[0] == pytest.approx(-cfg.bead_height_m)

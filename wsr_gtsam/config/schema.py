@@ -190,6 +190,11 @@ class ScanConfig:
     # would mark most far faces beyond ~1.5 m as possibly blind and leave the sides to
     # the odometry's distance scale.
     blind_tilt_rad: float = 0.0
+    # A far face's band point whose steeper neighbour ray returned just below the band
+    # nearer by more than this many σ of the pair's lateral noise landed on the
+    # frame's top: the neighbour is the face (core/scan/rules.py, _top_landed_to_face).
+    # inf: off.
+    top_landed_sigmas: float = 2.0
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,10 @@ learned from the near side's dense cluster), and not behind a top that the
 neighbouring steeper ray hit nearer (a mixed pixel at the frame's outer edge,
 or something beyond the frame). When the rays see only the top, the face was
 missed between two rays; the steeper neighbour's return just below the band,
-within a frame width inward, is then the face. Every kept point carries a σ
+within a frame width inward, is then the face; and where a far point's steeper
+neighbour returned just below the band, nearer than the point by more than the
+pair's noise, the point landed on the top (its height shifted by a bracket's
+roll) and the neighbour is the face. Every kept point carries a σ
 from its own ray (range noise projected on the lateral direction) and a
 profile bias bound: how far from the face a far point can lie on a bevelled top
 edge or a bead in the glass corner (docs/design.md, Frame dots).

@@ -35,6 +35,7 @@ from wsr_gtsam.core.scan.rules import (
     _ray_directions,
     _ray_offsets_ns,
     _stamp_name,
+    _top_landed_to_face,
 )
 from wsr_gtsam.errors import EstimationError, InputError
 from wsr_gtsam.records import Mount, Scan
@@ -248,6 +249,16 @@ def frame_face_points(
                     )
                     for f, b in zip(face, bias[side], strict=True)
                 ]
+            if y_face > config.near_face_max_m:  # a far face: rays that landed on the top
+                was = picked[side]
+                now = _top_landed_to_face(points, was, side, config)
+                if now != was:
+                    picked[side] = now
+                    face_y[side] = _median_seq([abs(float(xyz[r, 1])) for r in now])
+                    bias[side] = [
+                        b if r == w else _profile_bias(float(xyz[r, 2]), top, config)
+                        for r, w, b in zip(now, was, bias[side], strict=True)
+                    ]
             if not math.isfinite(top_learned) and sum(v >= top - margin for v in c_z) >= 2:
                 scan_top = top_learned = top
             continue

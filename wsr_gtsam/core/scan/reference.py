@@ -31,6 +31,7 @@ from wsr_gtsam.core.scan.rules import (
     _lone_ray_ok,
     _profile_bias,
     _stamp_name,
+    _top_landed_to_face,
 )
 from wsr_gtsam.errors import InputError
 from wsr_gtsam.records import Mount, Scan
@@ -290,6 +291,16 @@ def frame_face_points_reference(
                     )
                     for r, b in zip(rows[face], bias[side], strict=True)
                 ]
+            if y_face > config.near_face_max_m:  # a far face: rays that landed on the top
+                was = picked[side].tolist()
+                now = _top_landed_to_face(points, was, side, config)
+                if now != was:
+                    picked[side] = np.asarray(now, dtype=np.int64)
+                    face_y[side] = float(np.median(np.abs(points.xyz[picked[side], 1])))
+                    bias[side] = [
+                        b if r == w else _profile_bias(float(points.xyz[r, 2]), top, config)
+                        for r, w, b in zip(now, was, bias[side], strict=True)
+                    ]
             if not math.isfinite(top_learned) and np.sum(z[rows] >= top - margin) >= 2:
                 scan_top = top_learned = top  # a flat run of top above a face: the top
             continue

@@ -126,6 +126,38 @@ def _below_band_face(
     return nb
 
 
+def _top_landed_to_face(
+    points: ScanPoints, rows: list[int], side: int, config: ScanConfig
+) -> list[int]:
+    """A far face's rows, each that landed on the frame's top replaced by the face below it.
+
+    A far ray that clears the top edge lands on the top, up to a frame width
+    outward, at a height the near side cannot vouch for (a bracket's roll moves
+    a far face's heights by its lateral distance times the roll, more than a low
+    face is high). Its steeper neighbour passes the face lower: where that one
+    returned just below the band (above the glass plane) and nearer by more than
+    ``top_landed_sigmas`` σ of the two rays' lateral noise, but within a frame
+    width, the two are not on one vertical face: the band point is on the top
+    and the neighbour on the face. The neighbour is then taken instead. Within
+    the noise the band point stays: the two agree on the face.
+    """
+    if points.origin_m is None or not math.isfinite(config.top_landed_sigmas):
+        return rows
+    xyz = points.xyz
+    lo = config.frame_band_m[0]
+    out: list[int] = []
+    for row in rows:
+        nb = _steeper_neighbour(xyz, points.ray_index, points.origin_m, row, side)
+        swap = False
+        if nb >= 0 and -_GLASS_TOL_M <= float(xyz[nb, 2]) < lo:
+            lat, lat_nb = side * float(xyz[row, 1]), side * float(xyz[nb, 1])
+            sig = _dot_sigma(xyz[[row, nb]], points.origin_m, config)
+            tol = config.top_landed_sigmas * float(np.hypot(sig[0], sig[1]))
+            swap = lat_nb > 0.0 and tol < lat - lat_nb <= config.top_width_max_m + tol
+        out.append(nb if swap else row)
+    return out
+
+
 def _lone_ray_ok(points: ScanPoints, row: int, side: int, config: ScanConfig) -> bool:
     """Is a lone band point a far frame's, by its steeper neighbour ray? (else: noise).
 
