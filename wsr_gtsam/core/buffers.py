@@ -18,16 +18,24 @@ import numpy.typing as npt
 
 
 class Rows:
-    """Rows of a fixed trailing shape, appended one or many at a time."""
+    """Rows of a fixed trailing shape, appended one or many at a time.
+
+    Single rows (``append``) are collected in a Python list and written into the
+    array in one conversion when the rows are next read (``view``, indexing,
+    ``extend``): a per-row numpy assignment costs more than the estimator's whole
+    per-message work. So a row given to ``append`` must not change until then
+    (the estimator passes fresh floats, tuples and lists).
+    """
 
     def __init__(
         self, tail: tuple[int, ...] = (), dtype: npt.DTypeLike = float, capacity: int = 1024
     ) -> None:
         self._buf: npt.NDArray[Any] = np.empty((max(int(capacity), 1), *tail), dtype=dtype)
         self._n = 0
+        self._pending: list[Any] = []  # appended rows not yet in _buf
 
     def __len__(self) -> int:
-        return self._n
+        return self._n + len(self._pending)
 
     def _reserve(self, n: int) -> None:
         if n > len(self._buf):
@@ -35,21 +43,29 @@ class Rows:
             grown[: self._n] = self._buf[: self._n]
             self._buf = grown
 
-    def append(self, row: npt.ArrayLike) -> None:
-        """One row (shape ``tail``)."""
-        self._reserve(self._n + 1)
-        self._buf[self._n] = row
-        self._n += 1
-
-    def extend(self, rows: npt.ArrayLike) -> None:
-        """Several rows (shape ``(k, *tail)``)."""
-        a = np.asarray(rows, dtype=self._buf.dtype).reshape(-1, *self._buf.shape[1:])
+    def _write(self, a: npt.NDArray[Any]) -> None:
         self._reserve(self._n + len(a))
         self._buf[self._n : self._n + len(a)] = a
         self._n += len(a)
 
+    def _settle(self) -> None:
+        """Write the pending single rows into the array (one conversion for all)."""
+        if self._pending:
+            rows, self._pending = self._pending, []
+            self._write(np.asarray(rows, dtype=self._buf.dtype).reshape(-1, *self._buf.shape[1:]))
+
+    def append(self, row: npt.ArrayLike) -> None:
+        """One row (shape ``tail``, or its values row-major); read at the next view."""
+        self._pending.append(row)
+
+    def extend(self, rows: npt.ArrayLike) -> None:
+        """Several rows (shape ``(k, *tail)``)."""
+        self._settle()
+        self._write(np.asarray(rows, dtype=self._buf.dtype).reshape(-1, *self._buf.shape[1:]))
+
     def view(self) -> npt.NDArray[Any]:
         """The rows so far, read-only, sharing memory (no copy)."""
+        self._settle()
         v = self._buf[: self._n]
         v.flags.writeable = False
         return v

@@ -280,26 +280,27 @@ def update_flat(
 def integrate_rate_seq(
     stamps_ns: Sequence[int], rates: Sequence[float], t0_ns: int, t1_ns: int
 ) -> float:
-    """``integrate_rate`` on short Python sequences (the filter's few buffered samples)."""
+    """``integrate_rate`` on short Python sequences (the filter's few buffered samples).
+
+    One pass: the trapezoids from the value at ``t0`` over the samples inside
+    ``(t0, t1)`` to the value at ``t1``, summed in that order.
+    """
     if t1_ns <= t0_ns:
         return 0.0
     n = len(stamps_ns)
     if n == 0:
         raise InputError("gyro: no samples to integrate")
     xp = [(s - t0_ns) * 1e-9 for s in stamps_ns]
-    knots = [0.0]
-    vals = [_interp(0.0, xp, rates)]
-    for i in range(n):
-        if t0_ns < stamps_ns[i] < t1_ns:
-            knots.append(xp[i])
-            vals.append(float(rates[i]))
     k1 = (t1_ns - t0_ns) * 1e-9
-    knots.append(k1)
-    vals.append(_interp(k1, xp, rates))
     total = 0.0
-    for i in range(len(knots) - 1):
-        total += 0.5 * (vals[i + 1] + vals[i]) * (knots[i + 1] - knots[i])
-    return total
+    k_prev, v_prev = 0.0, _interp(0.0, xp, rates)
+    for i in range(n):
+        s = stamps_ns[i]
+        if t0_ns < s < t1_ns:
+            k, v = xp[i], float(rates[i])
+            total += 0.5 * (v + v_prev) * (k - k_prev)
+            k_prev, v_prev = k, v
+    return total + 0.5 * (_interp(k1, xp, rates) + v_prev) * (k1 - k_prev)
 
 
 def _interp(t: float, xp: Sequence[float], fp: Sequence[float]) -> float:
@@ -347,6 +348,13 @@ def _flat(m: FloatArray) -> list[float]:
     return flat
 
 
+def _frozen(m: FloatArray) -> tuple[FloatArray, list[float]]:
+    """A read-only float copy of matrix ``m`` and its row-major flat list."""
+    a = np.array(m, dtype=float)
+    a.flags.writeable = False
+    return a, _flat(a)
+
+
 @dataclass
 class Ekf:
     """The incremental filter: feed commands, IMU samples and odometry in stamp order.
@@ -363,6 +371,7 @@ class Ekf:
     def __post_init__(self) -> None:
         c = self.config
         self.P0 = as_array(c.P0)
+        # the noise matrices, each with its row-major flat list for the float steps
         self.Q = as_array(c.Q)
         self.R = as_array(c.R)
         self.Q_gyro = as_array(c.Q_gyro)
@@ -395,6 +404,44 @@ class Ekf:
         self.stop_window_ns = round(c.stop_window_s * 1e9)
         self._warned_gyro = False
         self._any_imu = False  # a gyro sample arrived at some point
+
+    # Q, R, Q_gyro, R_gyro: numpy matrices (read-only), replaceable as a whole; each
+    # keeps the flat list the float steps use, so a step converts nothing.
+    @property
+    def Q(self) -> FloatArray:  # noqa: N802 - paper symbol
+        """Input covariance of the command path (2×2, eq. 7)."""
+        return self._Q
+
+    @Q.setter
+    def Q(self, value: FloatArray) -> None:  # noqa: N802 - paper symbol
+        self._Q, self._q = _frozen(value)
+
+    @property
+    def R(self) -> FloatArray:  # noqa: N802 - paper symbol
+        """Odometry observation covariance of the command path (3×3, eq. 12)."""
+        return self._R
+
+    @R.setter
+    def R(self, value: FloatArray) -> None:  # noqa: N802 - paper symbol
+        self._R, self._r = _frozen(value)
+
+    @property
+    def Q_gyro(self) -> FloatArray:  # noqa: N802 - paper symbol
+        """Input noise density of the gyro path (2×2; per step ``Q_gyro/Δt``)."""
+        return self._Q_gyro
+
+    @Q_gyro.setter
+    def Q_gyro(self, value: FloatArray) -> None:  # noqa: N802 - paper symbol
+        self._Q_gyro, self._q_gyro = _frozen(value)
+
+    @property
+    def R_gyro(self) -> FloatArray:  # noqa: N802 - paper symbol
+        """Odometry observation covariance of the gyro path (3×3)."""
+        return self._R_gyro
+
+    @R_gyro.setter
+    def R_gyro(self, value: FloatArray) -> None:  # noqa: N802 - paper symbol
+        self._R_gyro, self._r_gyro = _frozen(value)
 
     @property
     def x(self) -> FloatArray:
@@ -442,11 +489,17 @@ class Ekf:
         if len(y) != 3:
             raise InputError(f"odometry at stamp {stamp_ns} ns: pose must have 3 values")
         tw = _ZERO_U if twist is None else (float(twist[0]), float(twist[1]))
+        self.step(stamp_ns, y, tw)
+        return self.x, self.P
+
+    def step(self, stamp_ns: int, y: list[float], tw: tuple[float, float]) -> None:
+        """``add_odometry`` on floats: pose ``y`` = [x, y, θ] (a list the filter keeps),
+        twist ``tw`` = (v, ω); the new state is ``flat_state()``."""
         if self.t_ns is None:
             # §6.2: x̂0 = x0 (the first measured pose), P = P0
             self._restart(stamp_ns, y, tw, at_rest=True)
             self._drop_stale_commands()
-            return self.x, self.P
+            return
         if stamp_ns <= self.t_ns:
             raise InputError(
                 f"odometry stamp {stamp_ns} ns is not after the EKF time {self.t_ns} ns"
@@ -457,11 +510,11 @@ class Ekf:
             self.stats.n_gap_resets += 1
             self._advance_commands_only(stamp_ns)
             self._restart(stamp_ns, y, tw, at_rest=False)
-            return self.x, self.P
-        R = self.R
+            return
+        R = self._r
         if self.use_gyro and self._gyro_covers(stamp_ns):
             self._advance_gyro(stamp_ns, y, self._odometry_speed(stamp_ns, y))
-            R = self.R_gyro
+            R = self._r_gyro
         else:
             if self.use_gyro:
                 self.stats.n_gyro_fallback += 1
@@ -481,14 +534,19 @@ class Ekf:
         self._twist = tw
         self._y_prev = y
         self._prune_imu()
-        return self.x, self.P
+
+    def flat_state(self) -> tuple[list[float], list[float]]:
+        """(x̂ (3,), P (9,) row-major) as the filter's own lists: every step makes new
+        ones, so they stay valid; do not modify them."""
+        return self._x, self._P
 
     # ------------------------------------------------------------------ internals
 
-    def _update(self, y: list[float], R: FloatArray) -> None:
-        out = update_flat(self._x, self._P, y, _flat(R))
+    def _update(self, y: list[float], R: list[float]) -> None:
+        out = update_flat(self._x, self._P, y, R)
         if out is None:  # singular P + R: the reference raises numpy's LinAlgError
-            xn, Pn = ekf_update(self.x, self.P, np.array(y), R)
+            Rm = np.array(R).reshape(3, 3)
+            xn, Pn = ekf_update(self.x, self.P, np.array(y), Rm)
             self._x, self._P = _flat(xn), _flat(Pn)
             return
         self._x, self._P = out
@@ -500,8 +558,8 @@ class Ekf:
 
         After a gap nothing is known of the motion, so the stop must settle anew.
         """
-        self.t_ns, self._x, self._P = stamp_ns, list(y), _flat(self.P0)
-        self._x[2] = _wrap_f(self._x[2])
+        self.t_ns, self._P = stamp_ns, _flat(self.P0)
+        self._x = [y[0], y[1], _wrap_f(y[2])]
         self._twist = tw
         self._y_prev = list(y)
         self._quiet_since = stamp_ns - self.settle_ns if at_rest else None
@@ -563,13 +621,17 @@ class Ekf:
             self._active = c
         pieces.append((t1, self._held_input(t1)))
         eps = 1e-9
-        cmds_zero = (
-            all(abs(u[0]) <= eps and abs(u[1]) <= eps for _, u in pieces) or not self._any_command
-        )
+        cmds_zero = True
+        if self._any_command:
+            for _, u in pieces:
+                if not (abs(u[0]) <= eps and abs(u[1]) <= eps):
+                    cmds_zero = False
+                    break
         still = self._still(t1, y, cmds_zero)
         ts, ws = self._imu_t, self._imu_w
         self.stats.n_gyro_steps += 1
-        self._read_stop(t1, y, cmds_zero, integrate_rate_seq(ts, ws, t0, t1))
+        whole = integrate_rate_seq(ts, ws, t0, t1)
+        self._read_stop(t1, y, cmds_zero, whole)
         if still:
             self.stats.n_still_steps += 1
             self._predict_density(t1, _ZERO_U)
@@ -580,7 +642,9 @@ class Ekf:
                 continue
             dt = (end - a) * 1e-9
             v = u_cmd[0] if v_odo is None else v_odo
-            w = integrate_rate_seq(ts, ws, a, end) / dt - self.gyro_bias
+            # the one piece of an interval without a command stamp: its integral is done
+            turn = whole if (a == t0 and end == t1) else integrate_rate_seq(ts, ws, a, end)
+            w = turn / dt - self.gyro_bias
             self._predict_density(end, (v, w))
 
     def _held_input(self, t_end: int) -> tuple[float, float]:
@@ -658,7 +722,7 @@ class Ekf:
         assert self.t_ns is not None
         dt = (t_end - self.t_ns) * 1e-9
         if dt > 0:
-            Q = [q / dt for q in _flat(self.Q_gyro)]
+            Q = [q / dt for q in self._q_gyro]
             self._x, self._P = predict_flat(self._x, self._P, u[0], u[1], dt, Q)
             self.stats.n_predictions += 1
         self.t_ns = t_end
@@ -685,7 +749,7 @@ class Ekf:
         assert self.t_ns is not None
         dt = (t_end - self.t_ns) * 1e-9
         if dt > 0:
-            self._x, self._P = predict_flat(self._x, self._P, u[0], u[1], dt, _flat(self.Q))
+            self._x, self._P = predict_flat(self._x, self._P, u[0], u[1], dt, self._q)
             self.stats.n_predictions += 1
         self.t_ns = t_end
 

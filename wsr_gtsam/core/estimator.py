@@ -41,6 +41,8 @@ import math
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from math import isfinite
+from typing import Any
 
 import numpy as np
 
@@ -127,55 +129,120 @@ class Estimator:
         self._counts = {"cmd_vel": 0, "odom": 0, "imu": 0, "scan": 0, "ground_truth": 0}
         self._scans: deque[Scan] = deque()
         self._handler: ScanHandler | None = None
+        self._last_odom_t: int | None = None  # stamp of the newest EKF state
+        self._max_yaw_rate = config.input.max_yaw_rate_radps
+        self._imu_speed_ok = abs(0.0) <= config.input.max_speed_mps  # a gyro has no speed
+        self._by_type: dict[type, Callable[[Any], None]] = {
+            Odometry: self._add_odom_record,
+            Command: self._add_command_record,
+            Imu: self._add_imu_record,
+            Scan: self._add_scan_record,
+            TruePose: self._add_truth_record,
+        }
 
     # ------------------------------------------------------------------ input
 
     def add(self, record: Record) -> None:
         """Consume one time-ordered record (Command, Odometry, Imu, Scan, TruePose)."""
-        t = self.config.topics
-        if isinstance(record, Odometry):
-            stamp = self._stamp(t.odom, record.stamp_ns)
-            _finite(t.odom, stamp, x=record.x, y=record.y, theta=record.theta)
-            _finite(t.odom, stamp, v=record.v, omega=record.omega)
-            if self._possible_odometry(t.odom, stamp, record) and self._accept(
-                "odom", t.odom, stamp, strict=True
-            ):
-                self._last_odom = record
-                self._add_odometry(stamp, record)
-        elif isinstance(record, Command):
-            stamp = self._stamp(t.cmd_vel, record.stamp_ns)
-            _finite(t.cmd_vel, stamp, v=record.v, omega=record.omega)
-            if self._possible("cmd_vel", t.cmd_vel, stamp, record.v, record.omega) and (
-                self._accept("cmd_vel", t.cmd_vel, stamp, strict=False)
-            ):
-                self.ekf.add_command(stamp, record.v, record.omega)
-        elif isinstance(record, Imu):
-            stamp = self._stamp(t.imu, record.stamp_ns)
-            g, a = record.gyro, record.accel
-            _finite(t.imu, stamp, gyro_x=g[0], gyro_y=g[1], gyro_z=g[2])
-            _finite(t.imu, stamp, accel_x=a[0], accel_y=a[1], accel_z=a[2])
-            if self._possible("imu", t.imu, stamp, 0.0, g[2]) and self._accept(
-                "imu", t.imu, stamp, strict=False
-            ):
-                self.imu.append(record)
-                self._imu_t.append(stamp)
-                self._imu_w.append(record.yaw_rate)
-                self.ekf.add_imu(stamp, record.yaw_rate)  # gyro-aided EKF (default preset)
-        elif isinstance(record, Scan):
-            stamp = self._stamp(t.scan, record.stamp_ns)
-            _finite(t.scan, stamp, angle_min=record.angle_min)
-            _finite(t.scan, stamp, angle_increment=record.angle_increment)
-            _finite(t.scan, stamp, time_increment=record.time_increment)
-            if self._accept("scan", t.scan, stamp, strict=False):
-                self._scans.append(record)
-                self._flush_scans()
-        elif isinstance(record, TruePose):
-            stamp = self._stamp(t.ground_truth, record.stamp_ns)
-            _finite(t.ground_truth, stamp, x=record.x, y=record.y, theta=record.theta)
-            if self._accept("ground_truth", t.ground_truth, stamp, strict=True):
-                self.truth.append(record)
-        else:
-            raise InputError(f"unsupported record type {type(record).__name__}")
+        handle = self._by_type.get(type(record))
+        if handle is None:
+            handle = self._handler_of(record)
+        handle(record)
+
+    def _handler_of(self, record: Record) -> Callable[[Any], None]:
+        """The handler of a record whose type is a subclass of a record type."""
+        for cls, handle in self._by_type.items():
+            if isinstance(record, cls):
+                return handle
+        raise InputError(f"unsupported record type {type(record).__name__}")
+
+    # One handler per record type. Each checks the fields in one expression and only on
+    # a failure goes through ``_finite``, which names the first bad field; this runs once
+    # per message, the inner loop of a batch run.
+
+    def _add_odom_record(self, o: Odometry) -> None:
+        topic = self.config.topics.odom
+        stamp = o.stamp_ns
+        if type(stamp) is not int:
+            stamp = self._stamp(topic, stamp)
+        if not (
+            isfinite(o.x) and isfinite(o.y) and isfinite(o.theta)
+            and isfinite(o.v) and isfinite(o.omega)
+        ):  # fmt: skip
+            _finite(topic, stamp, x=o.x, y=o.y, theta=o.theta)
+            _finite(topic, stamp, v=o.v, omega=o.omega)
+        if self._possible_odometry(topic, stamp, o) and self._accept(
+            "odom", topic, stamp, strict=True
+        ):
+            self._last_odom = o
+            self._add_odometry(stamp, o)
+
+    def _add_command_record(self, c: Command) -> None:
+        topic = self.config.topics.cmd_vel
+        stamp = c.stamp_ns
+        if type(stamp) is not int:
+            stamp = self._stamp(topic, stamp)
+        v, w = c.v, c.omega
+        if not (isfinite(v) and isfinite(w)):
+            _finite(topic, stamp, v=v, omega=w)
+        if self._possible("cmd_vel", topic, stamp, v, w) and (
+            self._accept("cmd_vel", topic, stamp, strict=False)
+        ):
+            self.ekf.add_command(stamp, v, w)
+
+    def _add_imu_record(self, r: Imu) -> None:
+        topic = self.config.topics.imu
+        stamp = r.stamp_ns
+        if type(stamp) is not int:
+            stamp = self._stamp(topic, stamp)
+        g, a = r.gyro, r.accel
+        wz = g[2]
+        if not (
+            isfinite(g[0]) and isfinite(g[1]) and isfinite(wz)
+            and isfinite(a[0]) and isfinite(a[1]) and isfinite(a[2])
+        ):  # fmt: skip
+            _finite(topic, stamp, gyro_x=g[0], gyro_y=g[1], gyro_z=wz)
+            _finite(topic, stamp, accel_x=a[0], accel_y=a[1], accel_z=a[2])
+        last = self._last_stamp.get("imu")
+        usual = last is not None and stamp >= last and self._imu_speed_ok
+        if usual and abs(wz) <= self._max_yaw_rate:
+            # what _possible and _accept decide for an in-order sample, without their calls
+            self._last_stamp["imu"] = stamp
+            self._counts["imu"] += 1
+        elif not (
+            self._possible("imu", topic, stamp, 0.0, wz)
+            and self._accept("imu", topic, stamp, strict=False)
+        ):
+            return
+        self.imu.append(r)
+        self._imu_t.append(stamp)
+        self._imu_w.append(wz)
+        self.ekf.add_imu(stamp, wz)  # gyro-aided EKF (default preset)
+
+    def _add_scan_record(self, r: Scan) -> None:
+        topic = self.config.topics.scan
+        stamp = r.stamp_ns
+        if type(stamp) is not int:
+            stamp = self._stamp(topic, stamp)
+        if not (
+            isfinite(r.angle_min) and isfinite(r.angle_increment) and isfinite(r.time_increment)
+        ):
+            _finite(topic, stamp, angle_min=r.angle_min)
+            _finite(topic, stamp, angle_increment=r.angle_increment)
+            _finite(topic, stamp, time_increment=r.time_increment)
+        if self._accept("scan", topic, stamp, strict=False):
+            self._scans.append(r)
+            self._flush_scans()
+
+    def _add_truth_record(self, r: TruePose) -> None:
+        topic = self.config.topics.ground_truth
+        stamp = r.stamp_ns
+        if type(stamp) is not int:
+            stamp = self._stamp(topic, stamp)
+        if not (isfinite(r.x) and isfinite(r.y) and isfinite(r.theta)):
+            _finite(topic, stamp, x=r.x, y=r.y, theta=r.theta)
+        if self._accept("ground_truth", topic, stamp, strict=True):
+            self.truth.append(r)
 
     def set_scan_handler(self, handler: ScanHandler | None) -> None:
         """Scans go to ``handler(scan)`` once the EKF covers them; buffered ones flush now."""
@@ -278,18 +345,26 @@ class Estimator:
     # ------------------------------------------------------------------ pipeline
 
     def _add_odometry(self, stamp: int, o: Odometry) -> None:
-        y = np.array([o.x, o.y, o.theta])
-        tw = np.array([o.v, o.omega])
-        x, P = self.ekf.add_odometry(stamp, y, tw)
+        y = [o.x, o.y, o.theta]
+        tw = (o.v, o.omega)
+        ekf = self.ekf
+        ekf.step(stamp, y, tw)
+        x, P = ekf.flat_state()
         idx = len(self._t)
         self._t.append(stamp)
         self._x.append(x)
         self._P.append(P)
         self._y.append(y)
         self._tw.append(tw)
+        self._last_odom_t = stamp
         if self.selector.offer(stamp, x):
-            self._add_keyframe(Keyframe(len(self.keyframes), stamp, idx, y, x, P))
-        self._flush_scans()
+            kf = Keyframe(
+                len(self.keyframes), stamp, idx, np.array(y), np.array(x),
+                np.array(P).reshape(3, 3),
+            )  # fmt: skip
+            self._add_keyframe(kf)
+        if self._scans:
+            self._flush_scans()
 
     def _add_keyframe(self, kf: Keyframe) -> None:
         adj = self.config.adjust
@@ -324,9 +399,9 @@ class Estimator:
         self.solver.update()
 
     def _flush_scans(self) -> None:
-        if self._handler is None or not len(self._t):
+        now = self._last_odom_t
+        if self._handler is None or now is None:
             return
-        now = int(self._t[-1])
         while self._scans:
             s = self._scans[0]
             end = s.stamp_ns + round(max(len(s.ranges) - 1, 0) * s.time_increment * 1e9)

@@ -55,7 +55,9 @@ class FrameTracker:
         self.mount = mount
         self.config = config
         self.faces: list[FacePoints] = []
-        # the same points concatenated as they arrive: O(1) snapshots (face_arrays)
+        # the same points concatenated, up to scan _n_concatenated of ``faces``: a snapshot
+        # (face_arrays) costs the scans since the last one
+        self._n_concatenated = 0
         self._face_t = Rows((), np.int64)
         self._face_xyz = Rows((3,))
         self._face_side = Rows((), np.int8)
@@ -76,15 +78,18 @@ class FrameTracker:
         self.top.update(faces)
         if len(faces):
             self.faces.append(faces)
-            self._face_t.extend(faces.stamps_ns)
-            self._face_xyz.extend(faces.xyz)
-            self._face_side.extend(faces.side)
-            self._face_sigma.extend(face_sigma(faces))
-            self._face_bias.extend(face_bias(faces))
             self._version += 1
 
     def face_arrays(self) -> FaceArrays:
         """All face points so far, concatenated (read-only views, no copy)."""
+        new = self.faces[self._n_concatenated :]
+        if new:  # one concatenation per call for the scans since the last one
+            self._n_concatenated = len(self.faces)
+            self._face_t.extend(np.concatenate([f.stamps_ns for f in new]))
+            self._face_xyz.extend(np.concatenate([f.xyz for f in new]))
+            self._face_side.extend(np.concatenate([f.side for f in new]))
+            self._face_sigma.extend(np.concatenate([face_sigma(f) for f in new]))
+            self._face_bias.extend(np.concatenate([face_bias(f) for f in new]))
         return FaceArrays(
             self._face_t.view(), self._face_xyz.view(), self._face_side.view(),
             self._face_sigma.view(), self._face_bias.view(),

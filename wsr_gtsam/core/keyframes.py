@@ -9,6 +9,7 @@ motion gives a single-pose graph.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,17 +36,19 @@ class KeyframeSelector:
 
     def __init__(self, config: KeyframeConfig) -> None:
         self.config = config
-        self._last: FloatArray | None = None
+        self._last: tuple[float, float, float] | None = None
         self._last_t = 0
 
-    def offer(self, stamp_ns: int, pose: FloatArray) -> bool:
+    def offer(self, stamp_ns: int, pose: Sequence[float] | FloatArray) -> bool:
         """True if the state at ``stamp_ns`` (pose in odom) is to be a keyframe."""
         c = self.config
-        if self._last is None:
+        last = self._last
+        if last is None:
             self._take(stamp_ns, pose)
             return True
-        dist = float(np.hypot(pose[0] - self._last[0], pose[1] - self._last[1]))
-        turn = abs(wrap(float(pose[2]) - float(self._last[2])))
+        # np.hypot on floats: libm's hypot, which rounds differently from math.hypot
+        dist = float(np.hypot(float(pose[0]) - last[0], float(pose[1]) - last[1]))
+        turn = abs(wrap(float(pose[2]) - last[2]))
         take = dist >= c.distance_m or turn >= c.heading_rad
         if not take and (stamp_ns - self._last_t) * 1e-9 >= c.interval_s:
             take = dist >= c.min_motion_m or turn >= c.min_turn_rad
@@ -53,6 +56,6 @@ class KeyframeSelector:
             self._take(stamp_ns, pose)
         return take
 
-    def _take(self, stamp_ns: int, pose: FloatArray) -> None:
-        self._last = np.array(pose, dtype=float)
+    def _take(self, stamp_ns: int, pose: Sequence[float] | FloatArray) -> None:
+        self._last = (float(pose[0]), float(pose[1]), float(pose[2]))
         self._last_t = stamp_ns
