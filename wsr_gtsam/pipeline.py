@@ -29,7 +29,7 @@ from wsr_gtsam.core.scan import ExtractionStats
 from wsr_gtsam.core.shape import WindowShape, fit_window, fit_window_mc
 from wsr_gtsam.core.window import LoopMeasurement, WindowGraphResult, solve_for_estimator
 from wsr_gtsam.errors import ConfigError, EstimationError, WsrError
-from wsr_gtsam.io.log import LogReader, LogSummary
+from wsr_gtsam.io.log import LogReader, LogSummary, paused_collector
 from wsr_gtsam.io.results import PlacedDots, ResultPaths, write_result_folder
 from wsr_gtsam.records import Mount, Record, TruePose, WindowTruth
 from wsr_gtsam.types import FloatArray, IntArray
@@ -376,7 +376,12 @@ def _optimize_log(
     # the frame-aware estimator cannot run without scans: say so with the file and topic
     require = ("odom", "scan") if config.window.enabled else ("odom",)
     step("reading")
-    with LogReader(path, config.topics, require=require, limits=config.input) as reader:
+    # reading and estimation keep every message, state and face point: no cycles among
+    # them for the cyclic collector to find (paused_collector says why)
+    with (
+        paused_collector(),
+        LogReader(path, config.topics, require=require, limits=config.input) as reader,
+    ):
         summary = reader.summary()
         timings["index"] = time.perf_counter() - t
         mount, mount_source = mount_from(config, reader.mount)

@@ -9,7 +9,7 @@ reads those, a bare ``.mcap`` from any ROS 2 tool, or a rosbag2 directory
 Reading makes one non-seeking pass over each file (the summary section is never
 needed), so a file cut off mid-recording still yields every complete chunk, plus the
 complete messages at the start of the cut chunk. Damage is recovered as ``mcap
-recover`` does: chunks are read and CRC-checked with the ``mcap`` package, a damaged
+recover`` does: chunks are CRC-checked as the ``mcap`` package checks them, a damaged
 one is skipped and its messages counted as lost, broken framing is crossed by a linear
 scan for the next intact chunk (:mod:`.mcap_parse`); :meth:`LogReader.summary`
 reports what was lost. Content is checked at the scan against ``input`` limits
@@ -30,7 +30,7 @@ metadata record named ``wsr.ground_truth``. MCAP metadata is a map of strings; i
 - ``extra``: JSON object of string → string (free-form notes; may be ``"{}"``)
 """
 
-from wsr_gtsam.io.log.reader import LogReader, LogSummary, TopicSummary
+from wsr_gtsam.io.log.reader import LogReader, LogSummary, TopicSummary, paused_collector
 from wsr_gtsam.io.log.repair import RepairResult, repair_log
 from wsr_gtsam.io.log.truth import GROUND_TRUTH_METADATA
 from wsr_gtsam.io.log.writer import LogWriter
@@ -44,6 +44,7 @@ __all__ = [
     "RepairResult",
     "TopicSummary",
     "path_msg",
+    "paused_collector",
     "pointcloud_msg",
     "polygon_msg",
     "repair_log",

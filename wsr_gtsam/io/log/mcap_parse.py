@@ -1,7 +1,9 @@
 """A non-seeking MCAP parser that recovers what a damaged or cut-off file still holds.
 
-Chunks are read and CRC-checked with the ``mcap`` package; a damaged one is skipped
-and its messages counted as lost, broken framing is crossed by a linear scan for the
+Chunks are decompressed, CRC-checked and split into records here (as the ``mcap``
+package's ``breakup_chunk`` does, at a fraction of its cost per record, and keeping the
+messages as slices of the decompressed bytes); a damaged one is skipped and its
+messages counted as lost, broken framing is crossed by a linear scan for the
 next intact chunk, and a file cut off mid-chunk yields the complete messages at the
 start of the cut chunk (as ``mcap recover`` does). Internal to :mod:`wsr_gtsam.io.log`.
 
@@ -13,13 +15,12 @@ from __future__ import annotations
 
 import io
 import struct
+import zlib
 from dataclasses import dataclass, field
-from typing import Any
 
 from mcap.data_stream import ReadDataStream
 from mcap.reader import make_reader
-from mcap.records import Channel, Chunk, Message, MessageIndex, Schema
-from mcap.stream_reader import breakup_chunk, get_chunk_data_stream
+from mcap.records import MessageIndex
 
 from wsr_gtsam.errors import LogError
 
@@ -94,10 +95,10 @@ class _McapParser:
     (or does not decompress, or holds a broken record) is skipped and its messages
     counted as lost (exactly, from the message index records that follow it); a broken
     record framing is resynchronised by a linear scan for the next intact chunk; the
-    summary section is never needed, so its damage costs nothing. Chunks are read and
-    checked with the ``mcap`` package (``Chunk.read``, ``breakup_chunk`` with CRC
-    validation, ``MessageIndex.read``); channels whose definition was lost with a
-    damaged chunk are taken from the summary section when it is intact.
+    summary section is never needed, so its damage costs nothing. Chunks are split by
+    ``_chunk_records`` (CRC checked as ``mcap``'s ``breakup_chunk`` checks it), message
+    indexes read with ``mcap``'s ``MessageIndex.read``; channels whose definition was
+    lost with a damaged chunk are taken from the summary section when it is intact.
     """
 
     def __init__(self, name: str) -> None:
@@ -202,22 +203,24 @@ class _McapParser:
             raise _CorruptError("chunk ends inside a record")
         return pos
 
-    def _read_chunk(self, b: memoryview, offset: int) -> tuple[Any, int]:
-        """The chunk record (mcap ``Chunk``) and its length as its own fields give it."""
+    def _read_chunk(self, b: memoryview, offset: int) -> tuple[_ChunkHead, int]:
+        """The chunk record's fields and its length as those fields give it."""
         if len(b) < _CHUNK.size + 4 + 8:
             raise _CorruptError(f"chunk at byte {offset} is shorter than its header")
+        t0, t1, size, crc = _CHUNK.unpack_from(b, 0)
         (clen,) = _U32.unpack_from(b, _CHUNK.size)
         if clen > 16:
             raise _CorruptError(f"chunk at byte {offset} names no known compression")
-        (dlen,) = _U64.unpack_from(b, _CHUNK.size + 4 + clen)
-        own = _CHUNK.size + 4 + clen + 8 + dlen
+        at = _CHUNK.size + 4 + clen
+        (dlen,) = _U64.unpack_from(b, at)
+        own = at + 8 + dlen
         if own > len(b):
             raise _CorruptError(f"chunk at byte {offset} is shorter than its length")
         try:
-            chunk = Chunk.read(ReadDataStream(io.BytesIO(bytes(b[:own]))))
-        except Exception as e:
-            raise _CorruptError(f"chunk at byte {offset}: {e or type(e).__name__}") from None
-        return chunk, own
+            comp = str(b[_CHUNK.size + 4 : at], "utf-8")
+        except UnicodeDecodeError:
+            raise _CorruptError(f"chunk at byte {offset}: its compression is no text") from None
+        return _ChunkHead(t0, t1, size, crc, comp, b[at + 8 : own]), own
 
     def _chunk(self, b: memoryview, offset: int) -> int:
         """Read one chunk's records (CRC checked); returns the chunk's own length."""
@@ -230,38 +233,72 @@ class _McapParser:
         if chunk.uncompressed_size > max(1 << 20, 4096 * len(chunk.data)):
             raise _CorruptError(f"chunk at byte {offset} claims {chunk.uncompressed_size} B")
         try:
-            records = breakup_chunk(chunk, validate_crc=True)
+            data = _chunk_data(chunk)
         except Exception as e:
             why = "fails its CRC check" if "crc" in str(e).lower() else f"is unreadable ({e})"
             raise _CorruptError(f"chunk at byte {offset} {why}") from None
-        staged: list[tuple[_Conn, int, bytes]] = []
+        staged: list[tuple[_Conn, int, memoryview]] = []
         schemas, channels = dict(self.schemas), dict(self.channels)
         try:
-            for r in records:
-                if isinstance(r, Schema):
-                    self.schemas[r.id] = (r.name, r.encoding, bytes(r.data))
-                elif isinstance(r, Channel):
-                    if r.id not in self.channels:
-                        self._add_channel(r.id, r.schema_id, r.topic, r.message_encoding)
-                elif isinstance(r, Message):
-                    conn = self._conn(r.channel_id)
-                    if conn is None:
-                        self.out.orphans += 1
-                        continue
-                    staged.append((conn, r.log_time, r.data))
-        except _CorruptError:
+            self._chunk_records(memoryview(data), offset, staged)
+        except (_CorruptError, struct.error, UnicodeDecodeError) as e:
             self.schemas, self.channels = schemas, channels
-            raise
-        for conn, t, data in staged:
-            conn.messages.append((t, data))
-            self.last_log_time = t
-            self.msg_count += 1
-            self.msg_bytes += len(data) + _MSG.size
+            if isinstance(e, _CorruptError):
+                raise
+            raise _CorruptError(f"chunk at byte {offset} is unreadable ({e})") from None
+        for conn, t, raw in staged:
+            conn.messages.append((t, raw))
+            self.msg_bytes += len(raw) + _MSG.size
+        if staged:
+            self.last_log_time = staged[-1][1]
+            self.msg_count += len(staged)
         self.chunk_bytes += len(b)
         if self._span is not None:
             self._span.after_ns = chunk.message_start_time
             self._span = None
         return own
+
+    def _chunk_records(
+        self, b: memoryview, offset: int, staged: list[tuple[_Conn, int, memoryview]]
+    ) -> None:
+        """The schema, channel and message records of a chunk's decompressed bytes: the
+        messages go to ``staged`` (slices of ``b``, no copy), the definitions to the parser.
+
+        Every record is framed by its own length; one that runs past the chunk, or a
+        message shorter than its header, makes the whole chunk damaged.
+        """
+        pos, n = 0, len(b)
+        rec, msg, conns = _REC.unpack_from, _MSG.unpack_from, self.channels
+        head = _MSG.size
+        last_cid, last_conn = -1, None
+        while pos < n:
+            if pos + 9 > n:
+                raise _CorruptError(f"chunk at byte {offset} ends inside a record header")
+            op, length = rec(b, pos)
+            start, end = pos + 9, pos + 9 + length
+            if end > n:
+                raise _CorruptError(f"chunk at byte {offset}: a record runs past its end")
+            if op == _OP_MESSAGE:
+                if length < head:
+                    raise _CorruptError(f"chunk at byte {offset}: a message shorter than 22 B")
+                cid, _seq, log_time, _pub = msg(b, start)
+                if cid != last_cid:
+                    last_cid, last_conn = cid, (conns.get(cid) or self._conn(cid))
+                if last_conn is None:
+                    self.out.orphans += 1
+                else:
+                    staged.append((last_conn, log_time, b[start + head : end]))
+            elif op == _OP_SCHEMA:
+                self._schema(b[start:end])
+                last_cid = -1
+            elif op == _OP_CHANNEL:
+                cid, sid = struct.unpack_from("<HH", b, start)
+                if cid not in conns:
+                    topic, p = _string(b[start:end], 4)
+                    enc, p = _string(b[start:end], p)
+                    self._add_channel(cid, sid, topic, enc)
+                last_cid = -1
+            pos = end
 
     def _skip_chunk(self, b: memoryview | None, offset: int, why: str) -> None:
         """Count a damaged chunk as lost; its message indexes, read next, give the count."""
@@ -317,7 +354,7 @@ class _McapParser:
                 if chunk.uncompressed_crc and chunk.uncompressed_size <= max(
                     1 << 20, 4096 * len(chunk.data)
                 ):
-                    get_chunk_data_stream(chunk, validate_crc=True)
+                    _chunk_data(chunk)
                     return pos
             except Exception:  # not a chunk after all: keep scanning
                 pass
@@ -447,6 +484,40 @@ class _McapParser:
         for sp in out.damaged_spans:
             sp.messages_estimate = round((sp.end - sp.start) * per_byte)
         return out
+
+
+@dataclass(frozen=True, slots=True)
+class _ChunkHead:
+    """A chunk record's fields; ``data`` is the (compressed) records, a slice of the file."""
+
+    message_start_time: int
+    message_end_time: int
+    uncompressed_size: int
+    uncompressed_crc: int
+    compression: str
+    data: memoryview
+
+
+def _chunk_data(chunk: _ChunkHead) -> bytes | memoryview:
+    """A chunk's records decompressed and CRC-checked (as ``mcap``'s ``breakup_chunk``)."""
+    data: bytes | memoryview
+    if chunk.compression == "zstd":
+        import zstandard  # (imported with mcap already: a dictionary look-up per chunk)
+
+        data = zstandard.decompress(chunk.data, chunk.uncompressed_size)
+    elif chunk.compression == "lz4":
+        import lz4.frame
+
+        data = bytes(lz4.frame.decompress(chunk.data))
+    else:
+        data = chunk.data
+    if chunk.uncompressed_crc != 0:
+        crc = zlib.crc32(data)
+        if crc != chunk.uncompressed_crc:
+            raise ValueError(
+                f"crc validation failed: expected {chunk.uncompressed_crc}, calculated {crc}"
+            )
+    return data
 
 
 @dataclass

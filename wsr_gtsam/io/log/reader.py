@@ -11,7 +11,9 @@ and splitting them out would pass that state around instead.
 
 from __future__ import annotations
 
+import contextlib
 import difflib
+import gc
 import logging
 import math
 import struct
@@ -75,6 +77,25 @@ _FROM_MSG: dict[tuple[str, str], Callable[[Any], Record] | None] = {
     (rt.LASER_SCAN, "scan"): rt.scan_from_msg,
     (rt.ODOMETRY, "ground_truth"): rt.true_pose_from_msg,
 }
+
+
+@contextlib.contextmanager
+def paused_collector() -> Iterator[None]:
+    """Python's cyclic garbage collector off for the block (restored after).
+
+    Reading a log allocates a few small objects per message (a tuple and a slice of
+    the file for each), hundreds of thousands of them, which live until the log is
+    closed; the collector would walk all of them again and again as they accumulate,
+    for nothing: they hold no reference cycles. Reference counting still frees
+    everything as usual.
+    """
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
 
 
 @dataclass(frozen=True)
@@ -146,6 +167,11 @@ class LogReader:
             if r not in _ROLE_TYPES:
                 raise ConfigError(f"require: unknown topic key {r!r} (one of {list(_ROLE_TYPES)})")
         files, storage = _log_files(self.path)
+        with paused_collector():
+            self._open(files, storage, require)
+
+    def _open(self, files: list[Path], storage: str, require: tuple[str, ...]) -> None:
+        """Parse every file of the log and index its streams."""
         contents: list[_FileContents] = []
         for f in files:
             if storage == "sqlite3":
