@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import io
+import zlib
 
-import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from mcap.reader import make_reader
@@ -59,8 +59,9 @@ def test_chunks_split_as_the_mcap_reader_reads_them(
     assert not got.truncated and not got.losses and not got.damaged_spans
 
 
-@pytest.mark.parametrize("compression", ["none", "zstd", "lz4"])
-def test_a_chunk_with_a_record_past_its_end_is_skipped_whole(compression: str) -> None:
+def test_a_chunk_with_a_record_past_its_end_is_skipped_whole() -> None:
+    """A message claiming more bytes than its chunk holds damages the chunk: skipped and
+    counted (``mcap``'s ``breakup_chunk`` would return it cut short, as if intact)."""
     msgs = [(0, t, bytes([t % 256]) * 40) for t in range(30)]
     data = bytearray(_mcap(msgs, 1, "none", 400))
     # the second chunk's first message claims a length past the chunk: that whole chunk
@@ -79,8 +80,6 @@ def test_a_chunk_with_a_record_past_its_end_is_skipped_whole(compression: str) -
     while data[pos] != 0x05:
         pos += 9 + int.from_bytes(data[pos + 1 : pos + 9], "little")
     data[pos + 1 : pos + 9] = (1 << 20).to_bytes(8, "little")
-    import zlib
-
     end = recs + int.from_bytes(data[recs - 8 : recs], "little")
     data[body + 24 : body + 28] = zlib.crc32(bytes(data[recs:end])).to_bytes(4, "little")
     got = _McapParser("x.mcap").parse(bytes(data))
