@@ -27,6 +27,7 @@ import numpy as np
 from wsr_gtsam.config import InputConfig, TopicsConfig
 from wsr_gtsam.errors import ConfigError, LogError
 from wsr_gtsam.io import ros_types as rt
+from wsr_gtsam.io.log.columns import BLOCK, Columns, columns
 from wsr_gtsam.io.log.mcap_parse import _Conn, _damage_report, _FileContents, _McapParser
 from wsr_gtsam.io.log.rosbag2 import _log_files, _read_sqlite
 from wsr_gtsam.io.log.truth import GROUND_TRUTH_METADATA, _truth_from_metadata
@@ -196,6 +197,7 @@ class LogReader:
         warnings: list[str] = []
         stamps: list[np.ndarray] = []
         self._streams: list[tuple[str, str, str, list[memoryview | bytes], list[int]]] = []
+        self._columns: dict[str, Columns] = {}  # topic → its fields, for one-layout streams
         tf_msgs: list[Any] = []
         topic_summaries = self._index_topics(name, by_topic, warnings, tf_msgs)
 
@@ -285,9 +287,13 @@ class LogReader:
                     tf_msgs.extend(self._decode(topic, msgtype, raw, t) for t, raw in msgs)
                     st = [t for t, _ in msgs]
                 else:
+                    # one layout for the whole stream: stamps and checks as columns
+                    cols = columns(role, msgtype, [raw for _, raw in msgs])
                     try:
                         st = (
-                            [rt.header_stamp_ns(raw) for _, raw in msgs]
+                            cols.stamps_ns.tolist()
+                            if cols is not None
+                            else [rt.header_stamp_ns(raw) for _, raw in msgs]
                             if msgtype in rt.HEADER_TYPES
                             else [t for t, _ in msgs]
                         )
@@ -300,11 +306,15 @@ class LogReader:
                         msgs = [m for m, k in zip(msgs, keep, strict=True) if k]
                         arr = arr[keep]
                         st = arr.tolist()
-                    keep = self._check_content(role, topic, msgtype, msgs, arr, warnings)
+                        cols = cols.take(keep) if cols is not None else None
+                    keep = self._check_content(role, topic, msgtype, msgs, arr, warnings, cols)
                     if keep is not None:
                         msgs = [m for m, k in zip(msgs, keep, strict=True) if k]
                         arr = arr[keep]
                         st = arr.tolist()
+                        cols = cols.take(keep) if cols is not None else None
+                    if cols is not None:
+                        self._columns[topic] = cols
                     back = int(np.count_nonzero(np.diff(arr) < 0)) if len(arr) > 1 else 0
                     if back:
                         warnings.append(f"{topic}: stamps go backwards {back} times (re-sorted)")
@@ -493,6 +503,7 @@ class LogReader:
         msgs: list[tuple[int, memoryview | bytes]],
         stamps: np.ndarray,
         warnings: list[str],
+        cols: Columns | None = None,
     ) -> np.ndarray | None:
         """Scan geometry (an error) and quaternion norms (a drop); the mask of kept messages."""
         name, lim = str(self.path), self.limits
@@ -503,12 +514,19 @@ class LogReader:
         if role not in ("odom", "ground_truth", "imu"):
             return None
         bad: list[tuple[int, float]] = []
-        keep = np.ones(len(msgs), dtype=bool)
-        for i, ((t, raw), stamp) in enumerate(zip(msgs, stamps.tolist(), strict=True)):
-            norm = self._quaternion_norm(role, topic, msgtype, raw, t)
-            if norm is not None and not abs(norm - 1.0) <= lim.quaternion_tolerance:
-                keep[i] = False
-                bad.append((stamp, norm))
+        if cols is not None:
+            norms = cols.quaternion_norms()
+            off = cols.has_quat & ~(np.abs(norms - 1.0) <= lim.quaternion_tolerance)
+            keep = ~off
+            at = np.flatnonzero(off)
+            bad = list(zip(stamps[at].tolist(), norms[at].tolist(), strict=True))
+        else:
+            keep = np.ones(len(msgs), dtype=bool)
+            for i, ((t, raw), stamp) in enumerate(zip(msgs, stamps.tolist(), strict=True)):
+                norm = self._quaternion_norm(role, topic, msgtype, raw, t)
+                if norm is not None and not abs(norm - 1.0) <= lim.quaternion_tolerance:
+                    keep[i] = False
+                    bad.append((stamp, norm))
         if not bad:
             return None
         what = "pose orientation" if role != "imu" else "orientation"
@@ -634,8 +652,20 @@ class LogReader:
         local = (self._order - self._starts[which]).tolist()
         streams = self._streams
         direct = [rt.fast_decoder(m, r) if fast else None for r, _, m, _, _ in streams]
+        # one-layout streams: records built from their columns, a block at a time
+        cols = [self._columns.get(t) if fast else None for _, t, _, _, _ in streams]
+        blocks: list[tuple[int, list[Record]]] = [(0, []) for _ in streams]
         is_le = rt.is_cdr_le
         for i, s in zip(local, which.tolist(), strict=True):
+            c = cols[s]
+            if c is not None:
+                lo, recs = blocks[s]
+                if not lo <= i < lo + len(recs):
+                    lo = i - i % BLOCK
+                    recs = c.records(streams[s][0], lo, lo + BLOCK)
+                    blocks[s] = (lo, recs)
+                yield recs[i - lo]
+                continue
             role, topic, msgtype, raws, st = streams[s]
             raw, stamp = raws[i], st[i]
             decode = direct[s]
@@ -675,6 +705,7 @@ class LogReader:
     def close(self) -> None:
         """Drop the file contents held in memory."""
         self._streams = []
+        self._columns = {}
         self._contents = []
         self._order = np.zeros(0, dtype=np.int64)
 
