@@ -189,6 +189,37 @@ def read_decode(path: Path) -> tuple[float, float]:
     return dt, dc
 
 
+_READ_DECODE = """
+import sys, time
+from wsr_gtsam.config import preset
+from wsr_gtsam.io.log import LogReader
+cfg = preset("default")
+t0, c0 = time.perf_counter(), time.process_time()
+with LogReader(sys.argv[1], cfg.topics) as reader:
+    n = sum(1 for _ in reader.records())
+print(time.perf_counter() - t0, time.process_time() - c0, n)
+"""
+
+
+def read_decode_with(path: Path, code_dir: Path, python: str) -> tuple[float, float]:
+    """``read_decode`` by the reader of the code in ``code_dir`` (a subprocess): each code's
+    rows are measured against its own floor."""
+    import os
+    import subprocess
+
+    env = {**os.environ, "PYTHONPATH": str(code_dir)}
+    done = subprocess.run(
+        [python, "-c", _READ_DECODE, str(path)],
+        env=env, cwd=path.parent, capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    if done.returncode != 0:
+        raise EstimationError(f"read+decode of {path.name} failed: {done.stderr.strip()[-300:]}")
+    wall, cpu, n = done.stdout.split()
+    if int(n) == 0:
+        raise EstimationError(f"{path.name}: no records")
+    return float(wall), float(cpu)
+
+
 def _parse_timings(stdout: str) -> dict[str, float]:
     lines = stdout.splitlines()
     at = next((i for i, ln in enumerate(lines) if ln.startswith("timings:")), None)
@@ -334,7 +365,8 @@ def render(rows: list[CliRun], notes: list[str]) -> str:
         "# `wsr optimize` end to end\n\n"
         "Simulated paper-window logs (30 Hz odometry, 10 Hz scans), each row one run of "
         "`wsr optimize` as a subprocess, with the read+decode time of the same log measured "
-        "just before it in the same run. Stage columns are the wall seconds `wsr optimize` "
+        "just before it in the same run, by the same code's reader (a subprocess too). "
+        "Stage columns are the wall seconds `wsr optimize` "
         "prints; process CPU is the child's user + system time (including the report "
         "process), which a shared machine's load inflates far less than wall time: on a "
         "loaded host read the CPU columns (× real time and the ratio to the read+decode "
@@ -418,7 +450,7 @@ def main() -> None:
                         continue
                     if a.resume and (code, p, laps) in done:
                         continue
-                    rd, rd_cpu = read_decode(path)
+                    rd, rd_cpu = read_decode_with(path, d, sys.executable)
                     wall, stages, info = run_cli(path, p, Path(tmp) / "out", d, sys.executable, {})
                     dur = (int(info["end_stamp_ns"]) - int(info["start_stamp_ns"])) * 1e-9  # type: ignore[call-overload]
                     kf = info["keyframes"]

@@ -72,7 +72,7 @@ def pipeline_split(path: Path, cfg: Config) -> dict[str, float]:
     est = Estimator(cfg, mount)
     tracker = FrameTracker(mount, cfg.scan)
     ekf_t, scan_t, graph_t = [0.0], [0.0], [0.0]
-    est.ekf.add_odometry = _timed(est.ekf.add_odometry, ekf_t)  # type: ignore[method-assign]
+    est.ekf.step = _timed(est.ekf.step, ekf_t)  # type: ignore[method-assign]
     est._add_keyframe = _timed(est._add_keyframe, graph_t)  # type: ignore[method-assign]
     est.set_scan_handler(_timed(tracker, scan_t))
     t = time.perf_counter()
