@@ -543,3 +543,52 @@ def test_filter_equals_a_reference_replay_of_its_steps(cfg: EkfConfig) -> None:
         x, P = ekf_update(x, P, ys[i], R)
         np.testing.assert_allclose(run.poses[i], x, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(run.covariances[i], P, rtol=1e-9, atol=1e-15)
+
+
+def _integrate_rate_seq_two_pass(
+    stamps_ns: list[int], rates: list[float], t0_ns: int, t1_ns: int
+) -> float:
+    """The earlier form of ``integrate_rate_seq``: knots and values listed, then summed."""
+    from wsr_gtsam.core.ekf import _interp
+
+    if t1_ns <= t0_ns:
+        return 0.0
+    xp = [(s - t0_ns) * 1e-9 for s in stamps_ns]
+    knots, vals = [0.0], [_interp(0.0, xp, rates)]
+    for i in range(len(stamps_ns)):
+        if t0_ns < stamps_ns[i] < t1_ns:
+            knots.append(xp[i])
+            vals.append(float(rates[i]))
+    k1 = (t1_ns - t0_ns) * 1e-9
+    knots.append(k1)
+    vals.append(_interp(k1, xp, rates))
+    total = 0.0
+    for i in range(len(knots) - 1):
+        total += 0.5 * (vals[i + 1] + vals[i]) * (knots[i + 1] - knots[i])
+    return total
+
+
+@given(
+    st.lists(st.floats(-5.0, 5.0), min_size=1, max_size=10),
+    st.lists(st.integers(1, 40), min_size=10, max_size=10),
+    st.integers(-60, 400),
+    st.integers(0, 400),
+)
+def test_one_pass_integral_equals_the_two_pass_form_exactly(
+    rates: list[float], gaps: list[int], a: int, span: int
+) -> None:
+    ts = (S + np.cumsum(gaps[: len(rates)]).astype(np.int64) * MS).tolist()
+    t0, t1 = S + a * MS, S + (a + span) * MS
+    assert integrate_rate_seq(ts, rates, t0, t1) == _integrate_rate_seq_two_pass(ts, rates, t0, t1)
+
+
+def test_noise_matrices_are_replaced_whole_and_read_only() -> None:
+    """The float steps use the flat copy made when a matrix is set: no stale copy."""
+    ekf = Ekf(GYRO)
+    with pytest.raises(ValueError, match="read-only"):
+        ekf.R_gyro[0, 0] = 1.0
+    ekf.R_gyro = np.eye(3) * 1e12
+    assert ekf._r_gyro == (np.eye(3) * 1e12).ravel().tolist()
+    q = np.diag([1e-3, 2e-3])
+    ekf.Q = q
+    assert ekf._q == q.ravel().tolist() and np.array_equal(ekf.Q, q)

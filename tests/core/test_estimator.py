@@ -3,16 +3,19 @@
 from __future__ import annotations
 
 import logging
+import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from tests.core.synthetic import T0_NS, interpolate_truth, rectangle_laps
 from wsr_gtsam.config import as_array, preset
 from wsr_gtsam.core.estimator import Estimator
 from wsr_gtsam.core.model import compose_jacobians
 from wsr_gtsam.errors import ConfigError, EstimationError, InputError
-from wsr_gtsam.records import Command, Imu, Odometry, Scan
+from wsr_gtsam.records import Command, Imu, Odometry, Scan, TruePose
 
 
 def _feed(name: str, laps: int = 3, seed: int = 21) -> tuple[Estimator, object]:
@@ -196,3 +199,64 @@ def test_scans_buffered_until_handled_and_imu_kept() -> None:
     est.add(_odom(1, 0.001))
     assert got == [scan] and est.pending_scans == 0
     assert len(est.imu) == 1 and est.stats()["n_scan"] == 1
+
+
+_FIELDS = {
+    "odom": ("x", "y", "theta", "v", "omega"),
+    "cmd_vel": ("v", "omega"),
+    "imu": ("gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y", "accel_z"),
+    "ground_truth": ("x", "y", "theta"),
+}
+
+
+def _record(topic: str, stamp: object, vals: list[float]) -> object:
+    if topic == "odom":
+        return Odometry(stamp, *vals)  # type: ignore[arg-type]
+    if topic == "cmd_vel":
+        return Command(stamp, *vals)  # type: ignore[arg-type]
+    if topic == "imu":
+        return Imu(stamp, (vals[0], vals[1], vals[2]), (vals[3], vals[4], vals[5]))  # type: ignore[arg-type]
+    return TruePose(stamp, *vals)  # type: ignore[arg-type]
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    topic=st.sampled_from(sorted(_FIELDS)),
+    bad=st.lists(
+        st.sampled_from([0.01, float("nan"), float("inf"), -float("inf")]), min_size=6, max_size=6
+    ),
+)
+def test_a_non_finite_field_is_named_first_in_field_order(topic: str, bad: list[float]) -> None:
+    """The handlers check all fields at once and name the first bad one, as field by field."""
+    names = _FIELDS[topic]
+    vals = bad[: len(names)]
+    est = Estimator(preset("default"))
+    first = next((n for n, v in zip(names, vals, strict=True) if not math.isfinite(v)), None)
+    rec = _record(topic, T0_NS, vals)
+    if first is None:
+        est.add(rec)  # type: ignore[arg-type]
+        return
+    with pytest.raises(InputError, match=rf"/{topic} message at stamp {T0_NS} ns: {first} is "):
+        est.add(rec)  # type: ignore[arg-type]
+
+
+def test_numpy_integer_stamps_are_taken_and_bools_refused() -> None:
+    est = Estimator(preset("default"))
+    est.add(Odometry(np.int64(T0_NS), 0.0, 0.0, 0.0))  # type: ignore[arg-type]
+    est.add(Imu(np.int64(T0_NS + 1), (0.0, 0.0, 0.01)))  # type: ignore[arg-type]
+    assert est.stats()["n_odom"] == 1 and est.stats()["n_imu"] == 1
+    assert isinstance(est.ekf_states().stamps_ns[0], np.int64)
+    with pytest.raises(InputError, match="not integer"):
+        est.add(Imu(True, (0.0, 0.0, 0.0)))  # type: ignore[arg-type]
+
+
+def test_an_impossible_or_late_gyro_sample_is_dropped_and_counted() -> None:
+    est = Estimator(preset("default"))
+    lim = preset("default").input.max_yaw_rate_radps
+    est.add(Imu(T0_NS + 10, (0.0, 0.0, 0.01)))
+    est.add(Imu(T0_NS + 20, (0.0, 0.0, 2 * lim)))  # impossible: rejected
+    est.add(Imu(T0_NS + 5, (0.0, 0.0, 0.01)))  # before the last: dropped
+    est.add(Imu(T0_NS + 20, (0.0, 0.0, 0.02)))  # equal stamps are taken (not strict)
+    s = est.stats()
+    assert s["n_imu"] == 2 and s["rejected_imu"] == 1 and s["dropped_imu"] == 1
+    assert est.imu_samples()[1].tolist() == [0.01, 0.02]
