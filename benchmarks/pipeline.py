@@ -220,6 +220,96 @@ def read_decode_with(path: Path, code_dir: Path, python: str) -> tuple[float, fl
     return float(wall), float(cpu)
 
 
+_ESTIMATE = """
+import contextlib, logging, sys, time
+from wsr_gtsam.config import preset
+from wsr_gtsam.io.log import LogReader
+from wsr_gtsam.pipeline import mount_from, run_records
+try:
+    from wsr_gtsam.io.log import paused_collector
+except ImportError:  # code from before the collector was paused
+    paused_collector = contextlib.nullcontext
+logging.basicConfig(level=logging.ERROR)
+cfg = preset(sys.argv[2])
+c0 = time.process_time()
+with LogReader(sys.argv[1], cfg.topics) as reader:
+    n = sum(1 for _ in reader.records())
+c1 = time.process_time()
+require = ("odom", "scan") if cfg.window.enabled else ("odom",)
+with paused_collector(), LogReader(sys.argv[1], cfg.topics, require=require, limits=cfg.input) as r:
+    c2 = time.process_time()
+    est, _, _ = run_records(r.records(), cfg, mount_from(cfg, r.mount)[0])
+c3 = time.process_time()
+print(c1 - c0, c2 - c1, c3 - c2, len(est.keyframes))
+"""
+
+
+def estimate_stages(
+    path: Path, preset_name: str, code_dir: Path, python: str
+) -> tuple[float, float, float, int]:
+    """CPU seconds of read+decode, of ``wsr optimize``'s index and of its read_and_estimate
+    (as ``pipeline._optimize_log`` runs them), by the code in ``code_dir``; keyframes."""
+    import os
+    import subprocess
+
+    env = {**os.environ, "PYTHONPATH": str(code_dir)}
+    done = subprocess.run(
+        [python, "-c", _ESTIMATE, str(path), preset_name],
+        env=env, cwd=path.parent, capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    if done.returncode != 0:
+        raise EstimationError(f"estimation of {path.name} failed: {done.stderr.strip()[-300:]}")
+    rd, index, run, kf = done.stdout.split()
+    return float(rd), float(index), float(run), int(kf)
+
+
+def estimate_main() -> None:
+    """CPU of the stages before the window graph, per code, interleaved repeats (medians).
+
+    ``python -m benchmarks.pipeline estimate --laps 10,55 --compare main=DIR``: one
+    subprocess per (log, preset, code, repeat), codes in turn, so load drifts hit all."""
+    import argparse
+    import statistics
+    import sys
+
+    from benchmarks.provenance import code_version
+
+    ap = argparse.ArgumentParser(description="CPU of index + read_and_estimate, per code")
+    ap.add_argument("mode", choices=["estimate"])
+    ap.add_argument("--laps", default="10")
+    ap.add_argument("--presets", default="default,paper")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--compare", default="", help="NAME=DIR: also the code in DIR")
+    ap.add_argument("--log-dir", required=True)
+    a = ap.parse_args()
+    here = Path(__file__).resolve().parents[1]
+    codes = [(code_version(), here)]
+    if a.compare:
+        name, _, d = a.compare.partition("=")
+        codes.insert(0, (name, Path(d)))
+    print(
+        "| code | preset | laps | keyframes | read+decode CPU s | index CPU s "
+        "| read_and_estimate CPU s | (index + read_and_estimate) / read+decode |"
+    )
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    for laps in [int(x) for x in a.laps.split(",") if x]:
+        path = Path(a.log_dir) / f"laps{laps}_seed{a.seed}.mcap"
+        for p in a.presets.split(","):
+            got: dict[str, list[tuple[float, float, float, int]]] = {c: [] for c, _ in codes}
+            for _ in range(a.repeats):
+                for code, d in codes:
+                    got[code].append(estimate_stages(path, p, d, sys.executable))
+            for code, _ in codes:
+                rd, ix, run = (statistics.median(r[i] for r in got[code]) for i in range(3))
+                kf = got[code][0][3]
+                print(
+                    f"| {code} | {p} | {laps} | {kf} | {rd:.2f} | {ix:.2f} | {run:.2f} "
+                    f"| {(ix + run) / rd:.2f} |",
+                    flush=True,
+                )
+
+
 def _parse_timings(stdout: str) -> dict[str, float]:
     lines = stdout.splitlines()
     at = next((i for i, ln in enumerate(lines) if ln.startswith("timings:")), None)
@@ -470,4 +560,9 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    import sys as _sys
+
+    if _sys.argv[1:2] == ["estimate"]:
+        estimate_main()
+    else:
+        main()
