@@ -14,18 +14,24 @@ from wsr_gtsam.core.window.levenberg import levenberg_marquardt
 from wsr_gtsam.core.window.model import KEY_S, KEY_W, poses_of
 
 
-def test_the_same_steps_as_gtsams_optimizer_on_a_window_graph() -> None:
-    """One lap's whole window graph from a drifted start: GTSAM's answer and iterations."""
+def _lap_window_graph() -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, int]:
+    """One lap's whole window graph (one association round) at a start 10 mm off; its keyframes."""
     lap = synth(laps=1, seed=2)
     problem = problem_of(lap)
-    cfg = default_config()
-    run, values, poses = wb.prepare_batch(problem, cfg, "rectangle", lap.corners + 0.01)
+    run, values, poses = wb.prepare_batch(
+        problem, default_config(), "rectangle", lap.corners + 0.01
+    )
     n = len(poses)
     wa.extend_bias_segments(values, run.gyro, n)
     wa.extend_keyframes(values, poses, run.edges, run.gyro, n, n)
     edge_of, weights, sigma = wb._associate_stage(run, values, poses, n, 0.1, problem.dots.key < n)
     base, odometry = run.stage_factors(n)
-    graph = run.round_graph(base, odometry, edge_of, weights, sigma, n)
+    return run.round_graph(base, odometry, edge_of, weights, sigma, n), values, n
+
+
+def test_the_same_steps_as_gtsams_optimizer_on_a_window_graph() -> None:
+    """One lap's whole window graph from a drifted start: GTSAM's answer and iterations."""
+    graph, values, n = _lap_window_graph()
     for params in (wa.lm_params(30, 1e-7), wa.lm_params(3, 1e-12)):
         ref = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
         want = ref.optimize()
@@ -65,16 +71,7 @@ def test_a_variable_no_factor_names_is_held_and_the_rest_solved() -> None:
 
 def test_the_step_tolerance_saves_the_confirming_iteration_within_its_bound() -> None:
     """``step_tol``: fewer linearisations, the answer within the tolerance of the full solve."""
-    lap = synth(laps=1, seed=2)
-    problem = problem_of(lap)
-    cfg = default_config()
-    run, values, poses = wb.prepare_batch(problem, cfg, "rectangle", lap.corners + 0.01)
-    n = len(poses)
-    wa.extend_bias_segments(values, run.gyro, n)
-    wa.extend_keyframes(values, poses, run.edges, run.gyro, n, n)
-    edge_of, weights, sigma = wb._associate_stage(run, values, poses, n, 0.1, problem.dots.key < n)
-    base, odometry = run.stage_factors(n)
-    graph = run.round_graph(base, odometry, edge_of, weights, sigma, n)
+    graph, values, n = _lap_window_graph()
     params = wa.lm_params(30, 1e-12)
     full, its_full = levenberg_marquardt(graph, values, params)
     tol = 1e-5
