@@ -3,7 +3,6 @@ writers they replaced (``repr`` of each float, ``str`` of each integer), on both
 
 from __future__ import annotations
 
-import csv
 from pathlib import Path
 
 import numpy as np
@@ -11,8 +10,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from tests.io.test_frame_dots_writer import _row_by_row  # the writer before format_rows
 from wsr_gtsam.io import text
-from wsr_gtsam.io.results import DOTS_HEADER, TUM_HEADER, PlacedDots, format_tum, write_frame_dots
+from wsr_gtsam.io.results import TUM_HEADER, PlacedDots, format_tum, write_frame_dots
 from wsr_gtsam.io.text import ZeroPadded, format_rows
 
 finite = st.floats(allow_nan=False, allow_infinity=False)
@@ -107,17 +107,6 @@ def test_tum_bytes_equal_the_row_by_row_writer(path_kind: str, negative: bool) -
     assert format_tum(stamps, poses) == _tum_row_by_row(stamps, poses)
 
 
-def _csv_row_by_row(path: Path, dots: dict[str, PlacedDots]) -> None:
-    """The frame-dots writer before ``format_rows``: one ``csv.writer`` row per dot."""
-    with path.open("w", encoding="utf-8", newline="") as f:
-        w = csv.writer(f, lineterminator="\n")
-        w.writerow(DOTS_HEADER)
-        for stage, d in dots.items():
-            for i in range(len(d.xy)):
-                w.writerow((stage, int(d.stamps_ns[i]), int(d.keyframe[i]), int(d.side[i]),
-                            repr(float(d.xy[i, 0])), repr(float(d.xy[i, 1]))))  # fmt: skip
-
-
 def test_frame_dots_bytes_equal_the_row_by_row_writer(path_kind: str, tmp_path: Path) -> None:
     rng = np.random.default_rng(7)
     n = 2500
@@ -131,5 +120,5 @@ def test_frame_dots_bytes_equal_the_row_by_row_writer(path_kind: str, tmp_path: 
     )
     dots = {"measured": d, "ekf, odd": d, "optimized": PlacedDots.from_arrays(np.zeros((0, 2)))}
     write_frame_dots(tmp_path / "a.csv", dots)
-    _csv_row_by_row(tmp_path / "b.csv", dots)
+    _row_by_row(tmp_path / "b.csv", dots)
     assert (tmp_path / "a.csv").read_bytes() == (tmp_path / "b.csv").read_bytes()
