@@ -26,7 +26,7 @@ from wsr_gtsam.core.window.factors import (
     block_factor,
     dot_summary_factor,
     odometry_factor,
-    summary_rows,
+    summary_rows_grouped,
 )
 from wsr_gtsam.core.window.model import (
     FAR_CLASSES,
@@ -600,14 +600,20 @@ def dot_summaries(
     idx = ok[order]
     kk, ee, fk = dots.key[idx], edge_of[idx], ff[idx]
     bounds = np.flatnonzero((np.diff(kk) != 0) | (np.diff(ee) != 0) | (np.diff(fk) != 0)) + 1
-    out: list[tuple[int, int, FloatArray, int]] = []
-    for grp in np.split(idx, bounds):
-        if len(grp) == 0:
-            continue
-        lat = extra[grp] if extra is not None else None
-        rows = summary_rows(dots.offset[grp], info[grp], lat)
-        out.append((int(dots.key[grp[0]]), int(edge_of[grp[0]]), rows, int(ff[grp[0]])))
-    return out
+    if len(idx) == 0:
+        return []
+    starts = np.r_[0, bounds, len(idx)]
+    lat = extra[idx] if extra is not None else None
+    rows = summary_rows_grouped(dots.offset[idx], info[idx], lat, starts)
+    return list(
+        zip(
+            kk[starts[:-1]].tolist(),
+            ee[starts[:-1]].tolist(),
+            rows,
+            fk[starts[:-1]].tolist(),
+            strict=True,
+        )
+    )
 
 
 def add_dot_factors(

@@ -177,6 +177,85 @@ def summary_rows(
     return np.sqrt(np.clip(lam, 0.0, None))[:, None] * V.T
 
 
+_GROUPED_CHUNK_ROWS = 1 << 16  # dots per chunk of outer products (memory: rows × columns²)
+
+
+def _psd_factor(M: FloatArray) -> FloatArray:
+    """R (G, c, c) with RᵀR = M for each positive semi-definite M (G, c, c).
+
+    Cholesky with diagonal pivoting, all G matrices at once: each row is the
+    largest remaining pivot's column of the Schur complement over its square
+    root, and what is left once every remaining pivot is within rounding of
+    zero (dependent columns: the mount columns of dots with one lateral
+    direction, say) is at most that in every entry, so ``RᵀR = M`` to rounding.
+    """
+    G, c, _ = M.shape
+    S = M.copy()
+    R = np.zeros_like(M)
+    at = np.arange(G)
+    diag = np.einsum("gii->gi", M)
+    tol = (c * np.finfo(float).eps) * np.maximum(diag.max(axis=1), np.finfo(float).tiny)
+    for k in range(c):
+        d = np.einsum("gii->gi", S)
+        p = np.argmax(d, axis=1)
+        piv = d[at, p]
+        ok = piv > tol
+        if not ok.any():
+            break
+        row = np.where(ok[:, None], S[at, :, p] / np.sqrt(np.where(ok, piv, 1.0))[:, None], 0.0)
+        R[:, k] = row
+        S -= row[:, :, None] * row[:, None, :]
+    return R
+
+
+def summary_rows_grouped(
+    offsets: FloatArray, info: FloatArray, lateral: FloatArray | None, starts: IntArray
+) -> list[FloatArray]:
+    """``summary_rows`` of each group of consecutive dots, in one pass of array operations.
+
+    Group g is dots ``starts[g] … starts[g+1] − 1`` (``starts`` ascending, from
+    0, ending at the dot count). Equal ``RᵀR`` (the cost), the rows themselves
+    from a pivoted Cholesky (``_psd_factor``) where ``summary_rows`` takes the eigen
+    decomposition: a Python loop of that per group costs more than its arithmetic.
+    """
+    cols = [np.ones((len(offsets), 1)), offsets] + ([lateral] if lateral is not None else [])
+    A = np.hstack(cols)
+    c = A.shape[1]
+    starts = np.asarray(starts, dtype=np.int64)
+    size = np.diff(starts)
+    out: list[FloatArray] = [np.zeros((0, c))] * len(size)
+    small = np.flatnonzero(size <= c)
+    sq = np.sqrt(info)[:, None] * A
+    for g in small:
+        out[g] = sq[starts[g] : starts[g + 1]]
+    big = np.flatnonzero(size > c)
+    if len(big) == 0:
+        return out
+    iu, ju = np.triu_indices(c)
+    At = np.ascontiguousarray(A.T)
+    Awt = At * info[None, :]
+    upper = np.empty((len(iu), len(size)))
+    # chunks of whole groups, each summed along the dots with one reduceat: the
+    # moment matrices' upper triangles, (entries, dots) contiguous along the dots
+    g0 = 0
+    while g0 < len(size):
+        g1 = int(np.searchsorted(starts, starts[g0] + _GROUPED_CHUNK_ROWS, side="right")) - 1
+        g1 = min(max(g1, g0 + 1), len(size))
+        lo, hi = int(starts[g0]), int(starts[g1])
+        prod = Awt[iu, lo:hi] * At[ju, lo:hi]
+        ne = np.flatnonzero(size[g0:g1] > 0) + g0  # reduceat cannot sum an empty group
+        if len(ne):
+            upper[:, ne] = np.add.reduceat(prod, starts[ne] - lo, axis=1)
+        g0 = g1
+    M = np.empty((len(big), c, c))
+    M[:, iu, ju] = upper[:, big].T
+    M[:, ju, iu] = upper[:, big].T
+    R = _psd_factor(M)
+    for i, g in enumerate(big):
+        out[g] = R[i]
+    return out
+
+
 def odometry_residual(
     edge: OdometryEdge, a: int, gyro: tuple[float, float, int] | None, v: gtsam.Values, want: bool
 ) -> tuple[FloatArray, list[FloatArray]]:

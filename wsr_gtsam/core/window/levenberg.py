@@ -65,6 +65,10 @@ def levenberg_marquardt(
     zero = gtsam.VectorValues()
     for q, d in dims:
         zero.insert(q, np.zeros(d))
+    # the damping's pieces by tangent dimension, made once
+    eye = {d: np.eye(d) for _, d in dims}
+    nil = {d: np.zeros(d) for _, d in dims}
+    unit = {d: gtsam.noiseModel.Unit.Create(d) for _, d in dims}
     while True:
         before = error
         linear = graph.linearize(values)
@@ -74,8 +78,9 @@ def levenberg_marquardt(
             damped = gtsam.GaussianFactorGraph()
             damped.push_back(linear)
             s = math.sqrt(lam)
+            scaled = {d: s * e for d, e in eye.items()}
             for q, d in dims:
-                damped.add(q, s * np.eye(d), np.zeros(d), gtsam.noiseModel.Unit.Create(d))
+                damped.add(q, scaled[d], nil[d], unit[d])
             accepted = stop = False
             try:
                 delta = damped.optimize(ordering)

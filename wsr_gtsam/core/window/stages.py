@@ -169,7 +169,8 @@ class FixedLagStages:
         self._add_fixed(n)
         if n_old > 0:
             self.links.append(self._odometry(n_old - 1))
-        moved = [i for i, blk in enumerate(self.blocks) if self._moved(blk)]
+        corners, mount = self.run.model.corners(values), self._mount_state()
+        moved = [i for i, blk in enumerate(self.blocks) if self._moved(blk, corners, mount)]
         fresh = self._new_blocks(n_old, n)
         self._associate(moved, fresh, gate_m)
         self.blocks += fresh
@@ -212,15 +213,18 @@ class FixedLagStages:
             [[mount_lateral_of(self.values)], np.zeros(3) if rot is None else rot]
         )
 
-    def _moved(self, blk: _Block) -> bool:
-        """Has what places this block's dots moved beyond the tolerance since it was built?"""
+    def _moved(self, blk: _Block, corners: FloatArray, mount: FloatArray) -> bool:
+        """Has what places this block's dots moved beyond the tolerance since it was built?
+
+        ``corners`` and ``mount`` (``_mount_state``): the window and the mount now.
+        """
         if blk.a < self.k0:
             return False
         p = self.poses[blk.a : blk.b]
         turn = np.abs(wrap_angle(p[:, 2] - blk.poses[:, 2]))
         dp = np.max(np.hypot(*(p[:, :2] - blk.poses[:, :2]).T) + blk.lever_m * turn)
-        dc = np.max(np.linalg.norm(self.run.model.corners(self.values) - blk.corners, axis=1))
-        dm = np.max(np.abs(self._mount_state() - blk.mount) * np.r_[1.0, np.full(3, blk.lever_m)])
+        dc = np.max(np.linalg.norm(corners - blk.corners, axis=1))
+        dm = np.max(np.abs(mount - blk.mount) * np.r_[1.0, np.full(3, blk.lever_m)])
         return bool(max(dp, dc, dm) > self.tol_m)
 
     def _associate(self, moved: list[int], fresh: list[_Block], gate_m: float) -> None:
