@@ -83,3 +83,39 @@ def test_the_step_tolerance_saves_the_confirming_iteration_within_its_bound() ->
     # off (0) is GTSAM's rule alone
     same, its0 = levenberg_marquardt(graph, values, params, 0.0)
     assert its0 == its_full and graph.error(same) == graph.error(full)
+
+
+def test_the_error_from_the_linearisation_gives_the_same_steps(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Without robust noise the first error comes from the linearisation: the same answer."""
+    from wsr_gtsam.core.window import levenberg as wl
+
+    graph, values, n = _lap_window_graph()
+    assert wl._gaussian(graph)
+    params = wa.lm_params(30, 1e-7)
+    fast, its_fast = levenberg_marquardt(graph, values, params, 1e-5)
+    monkeypatch.setattr(wl, "_gaussian", lambda g: False)
+    slow, its_slow = levenberg_marquardt(graph, values, params, 1e-5)
+    assert its_fast == its_slow >= 1
+    np.testing.assert_allclose(poses_of(fast, n), poses_of(slow, n), atol=1e-12)
+
+
+def test_a_robust_noise_model_is_seen() -> None:
+    """A Huber factor's error is not ½‖whitened r‖²: the graph's own error is taken then."""
+    from wsr_gtsam.core.window import levenberg as wl
+
+    graph = gtsam.NonlinearFactorGraph()
+    key = gtsam.symbol("x", 0)
+    graph.add(gtsam.PriorFactorPose2(key, gtsam.Pose2(), gtsam.noiseModel.Unit.Create(3)))
+    assert wl._gaussian(graph)
+    huber = gtsam.noiseModel.Robust.Create(
+        gtsam.noiseModel.mEstimator.Huber(1.0), gtsam.noiseModel.Unit.Create(3)
+    )
+    graph.add(gtsam.PriorFactorPose2(key, gtsam.Pose2(3, 0, 0), huber))
+    assert not wl._gaussian(graph)
+    v = gtsam.Values()
+    v.insert(key, gtsam.Pose2(0.5, 0, 0))
+    got, _ = levenberg_marquardt(graph, v, wa.lm_params(30, 1e-12))
+    want = gtsam.LevenbergMarquardtOptimizer(graph, v, wa.lm_params(30, 1e-12)).optimize()
+    assert got.atPose2(key).equals(want.atPose2(key), 1e-9)

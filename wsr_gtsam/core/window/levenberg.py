@@ -15,7 +15,9 @@ One stopping rule is added (``step_tol``): the solve ends after an accepted
 step whose size ``s`` (its largest entry) predicts a next step
 ``s² / _STEP_SCALE`` of at most ``step_tol``: the answer has stopped changing
 at that level. This saves the last linearisation, which GTSAM's error
-tolerances need only to see that the error stopped falling.
+tolerances need only to see that the error stopped falling. Without robust
+noise models the starting error is the first linearisation's at zero step
+(docs/design.md, "Stopping the window graph's LM"), one pass of the factors fewer.
 """
 
 from __future__ import annotations
@@ -54,7 +56,17 @@ def levenberg_marquardt(
         if q not in in_graph:
             ordering.push_back(q)
     values = initial
-    error = graph.error(values)
+    zero = gtsam.VectorValues()
+    for q, d in dims:
+        zero.insert(q, np.zeros(d))
+    # without robust noise models the linearisation's error at zero is the graph's error:
+    # the first iteration's linearisation then gives it without one more pass of the factors
+    linear: gtsam.GaussianFactorGraph | None = None
+    if _gaussian(graph):
+        linear = graph.linearize(values)
+        error = linear.error(zero)
+    else:
+        error = graph.error(values)
     lam, factor = params.getlambdaInitial(), params.getlambdaFactor()
     lam_lo, lam_hi = params.getlambdaLowerBound(), params.getlambdaUpperBound()
     rel_tol, abs_tol = params.getRelativeErrorTol(), params.getAbsoluteErrorTol()
@@ -62,16 +74,14 @@ def levenberg_marquardt(
     iterations = 0
     if error <= err_tol:
         return values, 0
-    zero = gtsam.VectorValues()
-    for q, d in dims:
-        zero.insert(q, np.zeros(d))
     # the damping's pieces by tangent dimension, made once
     eye = {d: np.eye(d) for _, d in dims}
     nil = {d: np.zeros(d) for _, d in dims}
     unit = {d: gtsam.noiseModel.Unit.Create(d) for _, d in dims}
     while True:
         before = error
-        linear = graph.linearize(values)
+        if linear is None:
+            linear = graph.linearize(values)
         old_linear = linear.error(zero)
         small = False
         while True:  # raise λ until a step makes progress
@@ -110,6 +120,7 @@ def levenberg_marquardt(
             if lam >= lam_hi:
                 stop = True
                 break
+        linear = None
         if stop and not accepted:
             return values, iterations
         decrease = before - error
@@ -122,6 +133,15 @@ def levenberg_marquardt(
             or not math.isfinite(before)
         ):
             return values, iterations
+
+
+def _gaussian(graph: gtsam.NonlinearFactorGraph) -> bool:
+    """No factor of ``graph`` has a robust noise model (its error is then ½‖whitened r‖²)."""
+    for i in range(graph.size()):
+        f = graph.at(i)
+        if hasattr(f, "noiseModel") and isinstance(f.noiseModel(), gtsam.noiseModel.Robust):
+            return False
+    return True
 
 
 def _dim(values: gtsam.Values, key: int) -> int:
