@@ -233,8 +233,11 @@ def odometry_edges(
         raise InputError("odometry: stamps must be strictly increasing")
     at_keys = interpolate_poses(ot, op, ks)
     edges: list[OdometryEdge] = []
+    # the samples strictly between keyframes a and a+1 (stamps increasing: a slice)
+    lo = np.searchsorted(ot, ks, side="right")
+    hi = np.searchsorted(ot, ks, side="left")
     for a in range(len(ks) - 1):
-        inside = (ot > ks[a]) & (ot < ks[a + 1])
+        inside = slice(lo[a], max(lo[a], hi[a + 1]))
         pts = np.vstack([at_keys[a : a + 1], op[inside], at_keys[a + 1 : a + 2]])
         dth = wrap_angle(np.diff(pts[:, 2]))
         dth = np.atleast_1d(dth)
