@@ -382,7 +382,7 @@ class FixedLagStages:
         order = gtsam.Ordering()
         for q in sorted(leaving):
             order.push_back(q)
-        _, rest = old.linearize(self.values).eliminatePartialMultifrontal(order)
+        _, rest = old.linearize(self.values).eliminatePartialSequential(order)
         marginal = gtsam.HessianFactor(rest)
         lin = gtsam.Values()
         for q in factor_keys(marginal):
