@@ -195,6 +195,18 @@ class ScanConfig:
     # frame's top: the neighbour is the face (core/scan/rules.py, _top_landed_to_face).
     # inf: off.
     top_landed_sigmas: float = 2.0
+    # A bead in the glass corner learned across scans (core/scan/fast.py, FrameTop): a
+    # dark or low near face gives one or two rays a scan, too few to tell a bead from
+    # noise; the bead-zone points' offsets from the face above them, of the last this
+    # many such points, tell it (rules._learned_bead_offset) ...
+    bead_learn_points: int = 400
+    # ... once there are at least this many.
+    bead_learn_min_points: int = 20
+    # The plain face those offsets are taken from ends this far below the frame's top:
+    # above it a near face's rays may be on the top's rounded or bevelled edge, outward
+    # (extrusions' visible edges: 1–3 mm radii or chamfers), and a low face would look
+    # as if its lower part stood inward on a bead (rules._bead_reference).
+    near_edge_guard_m: float = 0.004
 
 
 @dataclass(frozen=True)

@@ -63,7 +63,7 @@ class FrameTracker:
         self._face_side = Rows((), np.int8)
         self._face_sigma = Rows(())
         self._face_bias = Rows(())
-        self.top = FrameTop()  # the frame's top height, for the far faces
+        self.top = FrameTop(config)  # the frame's top height and bead, learned across scans
         self.n_scans = 0
         self.invalid: dict[str, int] = dict.fromkeys(INVALID_REASONS, 0)
         self._version = 0
@@ -74,7 +74,7 @@ class FrameTracker:
         points = scan_points_base(scan, self.mount)
         for reason, count in points.invalid.items():
             self.invalid[reason] = self.invalid.get(reason, 0) + count
-        faces = frame_face_points(points, self.config, self.top.value)
+        faces = frame_face_points(points, self.config, self.top.value, self.top.bead_offset_m)
         self.top.update(faces)
         if len(faces):
             self.faces.append(faces)

@@ -19,18 +19,20 @@ from wsr_gtsam.core.scan.records import (
     ScanPoints,
 )
 from wsr_gtsam.core.scan.rules import (
-    _above_bead,
-    _bead_seen,
+    _bead_samples,
     _behind_top,
     _below_band_face,
     _blind_bound,
+    _dense_above_bead,
     _dot_sigma,
     _invalid_counts,
     _is_dense,
+    _learned_bead_offset,
     _learned_top,
     _lone_bias,
     _lone_ray_ok,
     _median_seq,
+    _near_bead_face,
     _profile_bias,
     _ray_directions,
     _ray_offsets_ns,
@@ -163,29 +165,34 @@ def _face_of_cluster_seq(
 
 
 def _dense_face_seq(
-    lateral: list[float], z: list[float], config: ScanConfig
-) -> tuple[list[int], float, float]:
+    lateral: list[float], z: list[float], config: ScanConfig, bead_offset_m: float = math.nan
+) -> tuple[list[int], float, float, list[float]]:
     """``_dense_face`` on lists: the dense face above the glass corner's bead zone if it can."""
     tol, margin = config.face_tolerance_m, config.sparse_top_margin_m
     if min(z) < config.bead_height_m:
         face, y_face, top = _face_of_cluster_seq(lateral, z, tol, margin, config.bead_height_m)
-        if len(face) >= config.near_face_min_points and _bead_seen(
-            lateral, z, face, y_face, config
-        ):
-            return face, y_face, top
-    return _face_of_cluster_seq(lateral, z, tol, margin)
+        use, samples = _dense_above_bead(lateral, z, face, y_face, top, bead_offset_m, config)
+        if use:
+            return face, y_face, top, samples
+        return (*_face_of_cluster_seq(lateral, z, tol, margin), samples)
+    return (*_face_of_cluster_seq(lateral, z, tol, margin), [])
 
 
 def frame_face_points(
-    points: ScanPoints, config: ScanConfig, top_z_m: float = float("nan")
+    points: ScanPoints,
+    config: ScanConfig,
+    top_z_m: float = float("nan"),
+    bead_offset_m: float = float("nan"),
 ) -> FacePoints:
     """Band filter on base_link z, then per side the nearest cluster's vertical face.
 
     Dense clusters first: their top's height tells the sparse (far) faces from
     their tops; ``top_z_m`` (m, base_link z) is used when no dense face of this
-    scan shows it. Clutter far away in the same band (room walls) and the
-    opposite frame on the other side are separate clusters in ``|y|``; a lone
-    nearer point (fewer than ``config.min_cluster_points``) is skipped as noise.
+    scan shows it. ``bead_offset_m`` is the bead learned across scans
+    (:class:`FrameTop`; NaN: none), what a near face is read past. Clutter far
+    away in the same band (room walls) and the opposite frame on the other side
+    are separate clusters in ``|y|``; a lone nearer point (fewer than
+    ``config.min_cluster_points``) is skipped as noise.
     """
     lo, hi = config.frame_band_m
     xyz = points.xyz
@@ -213,11 +220,16 @@ def frame_face_points(
     bias: dict[int, list[float]] = {}
     face_y: dict[int, float] = {LEFT: float("nan"), RIGHT: float("nan")}
     tops: dict[int, float] = {}
+    shift: dict[int, float] = {}  # outward |y| shift of a side's points (a learned bead)
+    samples: list[float] = []  # the near face's bead-zone offsets from its plain part
     dense = {s: _is_dense([band_z[m] for m in mem], config) for s, (mem, _) in clusters.items()}
     for side, (members, c_lat) in clusters.items():
         if dense[side]:
             c_z = [band_z[m] for m in members]
-            face, y_face, tops[side] = _dense_face_seq(c_lat, c_z, config)
+            face, y_face, tops[side], dense_samples = _dense_face_seq(
+                c_lat, c_z, config, bead_offset_m
+            )
+            samples += dense_samples
             if face:
                 picked[side] = [band_i[members[f]] for f in face]
                 face_y[side] = y_face
@@ -235,7 +247,11 @@ def frame_face_points(
         behind = _behind_top(points, rows, side, top, margin)
         face, y_face = _sparse_face_seq(c_lat, c_z, margin, top, behind)
         if face:
-            face, y_face = _above_bead(face, c_lat, c_z, y_face, config)
+            if y_face <= config.near_face_max_m:
+                samples += _bead_samples(face, c_lat, c_z, top, config)
+            face, y_face, shift[side] = _near_bead_face(
+                face, c_lat, c_z, y_face, bead_offset_m, config
+            )
             picked[side] = [rows[f] for f in face]
             face_y[side] = y_face
             bias[side] = [_profile_bias(c_z[f], top, config) for f in face]
@@ -278,6 +294,9 @@ def frame_face_points(
     sides = [s for s in (LEFT, RIGHT) if s in picked for _ in picked[s]]
     sel = np.array(chosen, dtype=np.int64)
     sel_xyz = xyz[sel]
+    moved = [s * shift.get(s, 0.0) for s in (LEFT, RIGHT) if s in picked for _ in picked[s]]
+    if any(moved):
+        sel_xyz[:, 1] += np.array(moved, dtype=np.float64)
     return FacePoints(
         xyz=sel_xyz,
         side=np.array(sides, dtype=np.int8),
@@ -291,30 +310,47 @@ def frame_face_points(
             [b for s in (LEFT, RIGHT) if s in picked for b in bias[s]], dtype=np.float64
         ),
         top_z_m=scan_top,
+        bead_samples_m=tuple(samples),
     )
 
 
 class FrameTop:
-    """The frame's top height (base_link z, m) the recent dense faces showed: for far faces.
+    """What the recent scans showed of the frame's profile: the top's height and the bead.
 
-    A far face's few rays are told from its top by this height; a scan whose
-    own dense face shows the top uses that, any other scan the median of the
-    last ``n`` scans that showed it (NaN before the first).
+    A far face's few rays are told from its top by the top's height (base_link
+    z, m): a scan whose own dense face shows the top uses that, any other scan
+    the median of the last ``n`` scans that showed it (``value``, NaN before
+    the first). ``bead_offset_m`` is where the near face's bead-zone points lie
+    against the face above them (m, < 0: inward; NaN: no bead seen), learned
+    from the last ``scan.bead_learn_points`` samples (``rules._learned_bead_offset``).
     """
 
-    def __init__(self, n: int = 50) -> None:
+    def __init__(self, config: ScanConfig | None = None, n: int = 50) -> None:
+        cfg = config if config is not None else ScanConfig()
         self._recent: deque[float] = deque(maxlen=n)
         self._value = float("nan")
+        self._bead: deque[float] = deque(maxlen=max(cfg.bead_learn_points, 1))
+        self._cfg = cfg
+        self._bead_offset = float("nan")
 
     def update(self, face: FacePoints) -> None:
-        """Take the top height ``face`` showed, if it showed one."""
+        """Take the top height ``face`` showed, if it showed one, and its bead samples."""
         if math.isfinite(face.top_z_m):
             self._recent.append(face.top_z_m)
             self._value = _median_seq(list(self._recent))
+        if face.bead_samples_m:
+            self._bead.extend(face.bead_samples_m)
+            self._bead_offset = _learned_bead_offset(
+                list(self._bead), self._cfg.bead_learn_min_points
+            )
 
     @property
     def value(self) -> float:
         return self._value
+
+    @property
+    def bead_offset_m(self) -> float:
+        return self._bead_offset
 
 
 @dataclass(frozen=True)
@@ -336,13 +372,13 @@ def extract_faces(
     faces: list[FacePoints] = []
     invalid = dict.fromkeys(INVALID_REASONS, 0)
     n_scans = 0
-    top = FrameTop()
+    top = FrameTop(config)
     for scan in scans:
         n_scans += 1
         pts = scan_points_base(scan, mount)
         for k, v in pts.invalid.items():
             invalid[k] += v
-        fp = frame_face_points(pts, config, top.value)
+        fp = frame_face_points(pts, config, top.value, top.bead_offset_m)
         top.update(fp)
         if len(fp):
             faces.append(fp)

@@ -51,6 +51,9 @@ class FacePoints:
     outward (> 0, a bevelled top edge) or ``|bias_m|`` inward (< 0, a bead in
     the glass corner) of the face; 0 where the dense face resolves the profile.
     ``top_z_m`` is the frame's top height this scan's dense face showed (NaN if none).
+    ``bead_samples_m`` are the offsets (+ outward) of its near face's bead-zone
+    points from the face's plain part above them (``rules._bead_samples``):
+    what the bead state across scans is learned from.
     """
 
     xyz: FloatArray  # (K, 3) base_link
@@ -63,6 +66,7 @@ class FacePoints:
     sigma_m: FloatArray | None = None  # (K,) m; None: not known (graph's default)
     bias_m: FloatArray | None = None  # (K,) m, signed
     top_z_m: float = float("nan")
+    bead_samples_m: tuple[float, ...] = ()
 
     @property
     def y(self) -> FloatArray:

@@ -19,16 +19,17 @@ from wsr_gtsam.core.scan.records import (
     ScanPoints,
 )
 from wsr_gtsam.core.scan.rules import (
-    _above_bead,
-    _bead_seen,
+    _bead_samples,
     _behind_top,
     _below_band_face,
     _blind_bound,
+    _dense_above_bead,
     _dot_sigma,
     _is_dense,
     _learned_top,
     _lone_bias,
     _lone_ray_ok,
+    _near_bead_face,
     _profile_bias,
     _stamp_name,
     _top_landed_to_face,
@@ -203,36 +204,44 @@ def _face_of_cluster(
 
 
 def _dense_face(
-    lateral: FloatArray, z: FloatArray, config: ScanConfig
-) -> tuple[IntArray, float, float]:
+    lateral: FloatArray, z: FloatArray, config: ScanConfig, bead_offset_m: float = math.nan
+) -> tuple[IntArray, float, float, list[float]]:
     """The face of a dense cluster, taken above the glass corner's bead zone when it can.
 
     A gasket or sealant bead in the glass corner stands inward of the inner face
     up to its height (``scan.bead_height_m`` bounds it). The near face's lowest
     rays land on it, and a face taken from the lowest points would be read
     inward of the true one. So ``_face_of_cluster`` is run on the points above
-    that zone when at least ``scan.near_face_min_points`` of the face lie there
-    and the points below lie inward of it (``rules._bead_seen``); a low face
-    with fewer, or a plain face, keeps the whole cluster.
+    that zone when ``rules._dense_above_bead`` says so (a bead learned across
+    scans, ``bead_offset_m``, or this scan's points below lying inward of the
+    face above); a low face with fewer, or a plain face, keeps the whole
+    cluster. Also returns the bead zone's offsets, samples for the learned bead.
     """
     tol, margin = config.face_tolerance_m, config.sparse_top_margin_m
     if float(np.min(z)) < config.bead_height_m:
         face, y_face, top = _face_of_cluster(lateral, z, tol, margin, config.bead_height_m)
-        if len(face) >= config.near_face_min_points and _bead_seen(
-            lateral.tolist(), z.tolist(), face.tolist(), y_face, config
-        ):
-            return face, y_face, top
-    return _face_of_cluster(lateral, z, tol, margin)
+        use, samples = _dense_above_bead(
+            lateral.tolist(), z.tolist(), face.tolist(), y_face, top, bead_offset_m, config
+        )
+        if use:
+            return face, y_face, top, samples
+        return (*_face_of_cluster(lateral, z, tol, margin), samples)
+    return (*_face_of_cluster(lateral, z, tol, margin), [])
 
 
 def frame_face_points_reference(
-    points: ScanPoints, config: ScanConfig, top_z_m: float = float("nan")
+    points: ScanPoints,
+    config: ScanConfig,
+    top_z_m: float = float("nan"),
+    bead_offset_m: float = float("nan"),
 ) -> FacePoints:
     """Readable reference of :func:`frame_face_points` (the tests hold the fast one to it).
 
     Band filter on base_link z, then per side the nearest cluster's vertical face.
     Dense clusters first: their top's height tells the sparse (far) faces from
     their tops; ``top_z_m`` is used when no dense face of this scan shows it.
+    A sparse near face is read past the glass corner's bead learned across scans
+    (``bead_offset_m``, m, < 0; NaN: none): ``rules._near_bead_face``.
 
     Clutter far away in the same band (room walls) and the opposite frame on the
     other side are separate clusters in ``|y|``; a lone nearer point (fewer than
@@ -258,10 +267,15 @@ def frame_face_points_reference(
     bias: dict[int, list[float]] = {}
     face_y: dict[int, float] = {LEFT: float("nan"), RIGHT: float("nan")}
     tops: dict[int, float] = {}
+    shift: dict[int, float] = {}  # outward |y| shift of a side's points (a learned bead)
+    samples: list[float] = []  # the near face's bead-zone offsets from its plain part
     dense = {s: _is_dense(z[rows].tolist(), config) for s, (rows, _) in clusters.items()}
     for side, (rows, lateral) in clusters.items():
         if dense[side]:
-            face, y_face, tops[side] = _dense_face(lateral, z[rows], config)
+            face, y_face, tops[side], dense_samples = _dense_face(
+                lateral, z[rows], config, bead_offset_m
+            )
+            samples += dense_samples
             if len(face):
                 picked[side], face_y[side] = rows[face], y_face
                 bias[side] = [0.0] * len(face)
@@ -277,8 +291,11 @@ def frame_face_points_reference(
         behind = np.array(_behind_top(points, rows, side, top, margin), dtype=bool)
         face, y_face = _sparse_face(lateral, z[rows], margin, top, behind)
         if len(face):
-            kept, y_face = _above_bead(
-                face.tolist(), lateral.tolist(), z[rows].tolist(), y_face, config
+            lat_l, z_l = lateral.tolist(), z[rows].tolist()
+            if y_face <= config.near_face_max_m:
+                samples += _bead_samples(face.tolist(), lat_l, z_l, top, config)
+            kept, y_face, shift[side] = _near_bead_face(
+                face.tolist(), lat_l, z_l, y_face, bead_offset_m, config
             )
             face = np.asarray(kept, dtype=np.int64)
             picked[side], face_y[side] = rows[face], y_face
@@ -325,6 +342,9 @@ def frame_face_points_reference(
         side_arr = np.empty(0, dtype=np.int8)
         bias_arr = np.empty(0, dtype=np.float64)
     xyz = points.xyz[sel]
+    moved = np.array([s * shift.get(s, 0.0) for s in side_arr.tolist()], dtype=np.float64)
+    if np.any(moved != 0.0):
+        xyz[:, 1] += moved  # points.xyz[sel] is a copy
     return FacePoints(
         xyz=xyz,
         side=side_arr,
@@ -336,4 +356,5 @@ def frame_face_points_reference(
         sigma_m=_dot_sigma(xyz, points.origin_m, config),
         bias_m=bias_arr,
         top_z_m=scan_top,
+        bead_samples_m=tuple(samples),
     )

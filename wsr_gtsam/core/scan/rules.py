@@ -251,6 +251,82 @@ def _above_bead(
     return up, _median_seq([lateral[i] for i in up])
 
 
+def _bead_reference(z: float, top: float, config: ScanConfig) -> bool:
+    """Is a near face's point at height ``z`` on its plain vertical part (the reference)?
+
+    Above the bead zone (``bead_height_m``) and ``near_edge_guard_m`` below the
+    frame's ``top`` (m, base_link z; NaN: unknown, never): there it is neither
+    on a bead in the glass corner nor on a rounded or bevelled top edge.
+    """
+    return config.bead_height_m <= z < top - config.near_edge_guard_m
+
+
+def _bead_samples(
+    face: list[int], lateral: list[float], z: list[float], top: float, config: ScanConfig
+) -> list[float]:
+    """Offsets (m, + outward) of a sparse near face's bead-zone points from its plain part.
+
+    ``face`` indexes ``lateral`` and ``z`` (m). A face with points both below
+    ``bead_height_m`` and on its plain part (:func:`_bead_reference`, under
+    the ``top``) gives, for each low point, its ``|y|`` less the median ``|y|``
+    of the plain part: samples of where a ray landing low in the glass corner
+    lies against the face. One scan of a dark or low near face gives one or
+    two rays, too few to tell a bead from noise; the samples of many scans
+    (:class:`~wsr_gtsam.core.scan.FrameTop`) can.
+    """
+    up = [lateral[i] for i in face if _bead_reference(z[i], top, config)]
+    if not up:
+        return []
+    y_up = _median_seq(up)
+    return [lateral[i] - y_up for i in face if z[i] < config.bead_height_m]
+
+
+def _near_bead_face(
+    face: list[int],
+    lateral: list[float],
+    z: list[float],
+    y_face: float,
+    bead_offset_m: float,
+    config: ScanConfig,
+) -> tuple[list[int], float, float]:
+    """A sparse near face read past the glass corner's bead: its points, ``|y|`` and a shift (m).
+
+    Without a learned bead (``bead_offset_m`` NaN) as :func:`_above_bead`, shift 0.
+    With one (the median offset of the bead zone's points from the face above,
+    learned across scans, < 0: inward), the points above ``bead_height_m`` alone
+    are the face when there is any; a face of bead-zone points only is moved
+    outward by the learned offset (the returned shift, to add to ``|y|``): a
+    dark frame's single rays land on the bead as often as on the face above,
+    and dropping those scans would leave whole stretches of an edge without
+    dots.
+    """
+    if not (y_face <= config.near_face_max_m and math.isfinite(bead_offset_m)):
+        kept, y = _above_bead(face, lateral, z, y_face, config)
+        return kept, y, 0.0
+    up = [i for i in face if z[i] >= config.bead_height_m]
+    if up:
+        return up, _median_seq([lateral[i] for i in up]), 0.0
+    return face, y_face - bead_offset_m, -bead_offset_m
+
+
+def _learned_bead_offset(samples: list[float], min_samples: int) -> float:
+    """The bead zone's offset from the face (m, < 0) the samples show; NaN: no bead seen.
+
+    ``samples`` are the offsets of recent scans (:func:`_bead_samples`,
+    :func:`_dense_above_bead`). A bead is seen when there are at least
+    ``min_samples`` and their median lies inward of the face by more than
+    twice its standard error (1.25 × robust σ over the root of the count); on
+    a plain face the low points are face points and their median is 0.
+    """
+    n = len(samples)
+    if n < max(min_samples, 1):
+        return float("nan")
+    med = _median_seq(samples)
+    spread = 1.4826 * _median_seq([abs(v - med) for v in samples])
+    se = 1.2533 * spread / math.sqrt(n)
+    return med if med < -max(2.0 * se, _MIN_FACE_TOL_M) else float("nan")
+
+
 def _bead_seen(
     lateral: list[float], z: list[float], face: list[int], y_face: float, config: ScanConfig
 ) -> bool:
@@ -263,17 +339,61 @@ def _bead_seen(
     more than twice the face's own spread over their count's root: on a plain
     face they are face points, and dropping them only loses data.
     """
-    low = [
-        lateral[i] - y_face
+    low = [lateral[i] - y_face for i in _bead_zone(lateral, z, y_face, config)]
+    if not low:
+        return False
+    spread = 1.4826 * _median_seq([abs(lateral[i] - y_face) for i in face])
+    return _median_seq(low) < -max(2.0 * spread / math.sqrt(len(low)), _MIN_FACE_TOL_M)
+
+
+def _bead_zone(
+    lateral: list[float], z: list[float], y_face: float, config: ScanConfig
+) -> list[int]:
+    """Indices of a cluster's points in the bead zone of a face at ``|y|`` = ``y_face`` (m).
+
+    The points below ``bead_height_m`` within ``bead_height_m`` inward of the
+    face (and ``face_tolerance_m`` outward): where a bead in the glass corner
+    would put them.
+    """
+    return [
+        i
         for i in range(len(z))
         if z[i] < config.bead_height_m
         and -config.bead_height_m - config.face_tolerance_m <= lateral[i] - y_face
         and lateral[i] - y_face <= config.face_tolerance_m
     ]
-    if not low:
-        return False
-    spread = 1.4826 * _median_seq([abs(lateral[i] - y_face) for i in face])
-    return _median_seq(low) < -max(2.0 * spread / math.sqrt(len(low)), _MIN_FACE_TOL_M)
+
+
+def _dense_above_bead(
+    lateral: list[float],
+    z: list[float],
+    face: list[int],
+    y_face: float,
+    top: float,
+    bead_offset_m: float,
+    config: ScanConfig,
+) -> tuple[bool, list[float]]:
+    """Is a dense face taken above the bead zone? And its bead samples for the learned state.
+
+    ``face`` (indices, ``|y|`` = ``y_face``) is the face found above
+    ``bead_height_m``. With a bead learned across scans (``bead_offset_m``
+    finite) one point there suffices; without, ``near_face_min_points`` and
+    this scan's own evidence (:func:`_bead_seen`). The samples are the bead
+    zone's offsets from the face's plain part (:func:`_bead_reference` under
+    the ``top``, m), of a near face (``near_face_max_m``) only.
+    """
+    if not face:
+        return False, []
+    near = y_face <= config.near_face_max_m
+    ref = [lateral[i] for i in face if _bead_reference(z[i], top, config)]
+    samples: list[float] = []
+    if near and ref:
+        y_ref = _median_seq(ref)
+        samples = [lateral[i] - y_ref for i in _bead_zone(lateral, z, y_ref, config)]
+    if near and math.isfinite(bead_offset_m):
+        return True, samples
+    use = len(face) >= config.near_face_min_points and _bead_seen(lateral, z, face, y_face, config)
+    return use, samples
 
 
 def _is_dense(z: list[float], config: ScanConfig) -> bool:
