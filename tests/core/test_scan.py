@@ -13,6 +13,7 @@ from wsr_gtsam.core.scan import (
     LEFT,
     RIGHT,
     FrameTop,
+    ScanPoints,
     extract_faces,
     frame_face_points,
     frame_face_points_reference,
@@ -258,15 +259,16 @@ _height = st.one_of(st.floats(-0.02, 0.08), st.sampled_from([0.003, 0.06, 0.03])
     min_points=st.integers(1, 3),
     origin=st.sampled_from([None, (0.0, 0.0, 0.17), (0.01, -0.02, 0.1)]),
     top=st.one_of(st.just(float("nan")), st.floats(0.0, 0.07)),
+    bead=st.one_of(st.just(float("nan")), st.floats(-0.008, -0.001)),
 )
-def test_frame_face_points_equals_reference(pts, snap, min_points, origin, top) -> None:  # type: ignore[no-untyped-def]
+def test_frame_face_points_equals_reference(pts, snap, min_points, origin, top, bead) -> None:  # type: ignore[no-untyped-def]
     # snapped lateral values make ties, exact medians and equal-height points likely;
     # with the laser's origin the neighbour-ray rules run on whatever rays are adjacent
     xyz = [[0.0, round(y, 2) if snap else y, z] for y, z in pts]
     points = _points_from(np.array(xyz, dtype=float).reshape(-1, 3), origin)
     cfg = ScanConfig(min_cluster_points=min_points, sparse_face_points=8 if snap else 4)
-    ref = frame_face_points_reference(points, cfg, top)
-    fast = frame_face_points(points, cfg, top)
+    ref = frame_face_points_reference(points, cfg, top, bead)
+    fast = frame_face_points(points, cfg, top, bead)
     _assert_same_faces(fast, ref)
 
 
@@ -280,6 +282,7 @@ def _assert_same_faces(fast, ref) -> None:  # type: ignore[no-untyped-def]
     np.testing.assert_array_equal(fast.sigma_m, ref.sigma_m)
     np.testing.assert_array_equal(fast.bias_m, ref.bias_m)
     assert fast.top_z_m == ref.top_z_m or (np.isnan(fast.top_z_m) and np.isnan(ref.top_z_m))
+    assert fast.bead_samples_m == ref.bead_samples_m
     for side in (LEFT, RIGHT):
         a, b = fast.face_y_m[side], ref.face_y_m[side]
         assert a == b or (np.isnan(a) and np.isnan(b))
@@ -302,8 +305,9 @@ def test_fast_extraction_equals_reference_on_a_bundled_recording() -> None:
         ref_pts = scan_points_base_reference(scan, mount)
         pts = scan_points_base(scan, mount)
         np.testing.assert_allclose(pts.xyz, ref_pts.xyz, rtol=0, atol=1e-12)
-        fast = frame_face_points(pts, cfg, top.value)
-        _assert_same_faces(fast, frame_face_points_reference(ref_pts, cfg, top.value))
+        fast = frame_face_points(pts, cfg, top.value, top.bead_offset_m)
+        ref = frame_face_points_reference(ref_pts, cfg, top.value, top.bead_offset_m)
+        _assert_same_faces(fast, ref)
         top.update(fast)
         n_faces += len(fast)
     assert n_faces > 3 * len(scans)  # the recording's scans do see the frame
@@ -338,3 +342,58 @@ def test_a_plain_near_face_keeps_its_lowest_points() -> None:
     top = [[0, -0.2 - d, 0.03] for d in (0.004, 0.01, 0.02, 0.03)]
     fp = frame_face_points(_points_from(face + top), ScanConfig())
     assert len(fp) == 5 and fp.face_y_m[RIGHT] == pytest.approx(0.2)
+
+
+def _dark_near_face(*rows: tuple[float, float]) -> ScanPoints:
+    """A sparse near face (right side): ``(|y|, z)`` of its one or two rays, m."""
+    return _points_from(np.array([[0.0, -y, z] for y, z in rows], dtype=float))
+
+
+def test_a_bead_learned_across_scans_reads_a_dark_near_face_past_it() -> None:
+    """A dark frame gives the near face one or two rays a scan: one scan cannot tell a bead.
+
+    Scans whose two rays straddle the bead zone (one on the face at 0.2 m, one
+    on a gasket 5 mm inward) teach the bead; afterwards a scan with one ray
+    above the zone is read from it alone, and a scan with only bead rays is
+    moved out by the learned offset. Without the learned bead both stay inward.
+    """
+    cfg, top_z = ScanConfig(), 0.03  # the top as earlier dense faces showed it
+    state = FrameTop(cfg)
+    for _ in range(cfg.bead_learn_min_points):
+        state.update(frame_face_points(_dark_near_face((0.2, 0.012), (0.195, 0.005)), cfg, top_z))
+    bead = state.bead_offset_m
+    assert bead == pytest.approx(-0.005)
+    straddle = _dark_near_face((0.2, 0.013), (0.1955, 0.0055))
+    only_bead = _dark_near_face((0.195, 0.005), (0.1955, 0.006))
+    for pts in (straddle, only_bead):
+        fast = frame_face_points(pts, cfg, top_z, bead)
+        _assert_same_faces(fast, frame_face_points_reference(pts, cfg, top_z, bead))
+        assert fast.face_y_m[RIGHT] == pytest.approx(0.2, abs=0.001)
+        np.testing.assert_allclose(np.abs(fast.y), 0.2, atol=0.001)
+        # without it: the bead rays are taken as the face, inward
+        plain = frame_face_points(pts, cfg, top_z)
+        assert plain.face_y_m[RIGHT] < 0.2 - 0.002
+
+
+def test_a_low_face_with_a_round_top_edge_is_not_taken_for_a_bead() -> None:
+    """A low dense face (11 mm) whose rays above the bead zone land on its rounded top edge.
+
+    Those rays lie outward of the face, so its lower rays look inward of them;
+    only the face ``near_edge_guard_m`` below the top may serve as the plain
+    part a bead is measured from, and here there is none: no bead is learned,
+    and the face stays where its lower rays are.
+    """
+    face = [[0.0, -0.2, 0.003 + 0.001 * k] for k in range(5)]
+    edge = [[0.0, -0.2005 - 0.0005 * k, 0.0085 + 0.0005 * k] for k in range(5)]  # from 8.5 mm
+    top = [[0.0, -0.2 - d, 0.011] for d in (0.005, 0.01, 0.02, 0.03)]
+    pts = _points_from(np.array(face + edge + top, dtype=float))
+    cfg = ScanConfig()
+    state = FrameTop(cfg)
+    for _ in range(2 * cfg.bead_learn_min_points):
+        fp = frame_face_points(pts, cfg, float("nan"), state.bead_offset_m)
+        _assert_same_faces(
+            fp, frame_face_points_reference(pts, cfg, float("nan"), state.bead_offset_m)
+        )
+        state.update(fp)
+    assert np.isnan(state.bead_offset_m)
+    assert fp.face_y_m[RIGHT] == pytest.approx(0.2, abs=0.0003)
