@@ -397,3 +397,19 @@ def test_a_low_face_with_a_round_top_edge_is_not_taken_for_a_bead() -> None:
         state.update(fp)
     assert np.isnan(state.bead_offset_m)
     assert fp.face_y_m[RIGHT] == pytest.approx(0.2, abs=0.0003)
+
+
+def test_a_learned_bead_does_not_move_a_dense_face_onto_the_top() -> None:
+    """A learned bead reads a dense face above the bead zone only where a bead can be.
+
+    The face's rays (0.185 m) are all low, and the points above the zone are
+    the top's (15–45 mm outward): none of the low points lies within a bead's
+    height inward of those, so they are a face, not a bead, and stay the face.
+    """
+    face = [[0.0, -0.185, 0.003 + 0.001 * k] for k in range(5)]
+    top = [[0.0, -0.2 - 0.01 * k, 0.011 + 0.0005 * k] for k in range(4)]
+    pts = _points_from(np.array(face + top, dtype=float))
+    cfg, bead = ScanConfig(), -0.003
+    fp = frame_face_points(pts, cfg, float("nan"), bead)
+    _assert_same_faces(fp, frame_face_points_reference(pts, cfg, float("nan"), bead))
+    assert fp.face_y_m[RIGHT] == pytest.approx(0.185, abs=0.0005)

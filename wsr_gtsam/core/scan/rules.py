@@ -377,7 +377,9 @@ def _dense_above_bead(
 
     ``face`` (indices, ``|y|`` = ``y_face``) is the face found above
     ``bead_height_m``. With a bead learned across scans (``bead_offset_m``
-    finite) one point there suffices; without, ``near_face_min_points`` and
+    finite) one point there suffices, unless the cluster's low points all lie
+    beyond a bead's reach of it (:func:`_bead_zone` empty: those are the face,
+    and the points above it the top's); without, ``near_face_min_points`` and
     this scan's own evidence (:func:`_bead_seen`). The samples are the bead
     zone's offsets from the face's plain part (:func:`_bead_reference` under
     the ``top``, m), of a near face (``near_face_max_m``) only.
@@ -391,7 +393,10 @@ def _dense_above_bead(
         y_ref = _median_seq(ref)
         samples = [lateral[i] - y_ref for i in _bead_zone(lateral, z, y_ref, config)]
     if near and math.isfinite(bead_offset_m):
-        return True, samples
+        # a bead stands within its height inward of the face: low points of the
+        # cluster none of which lies there are a face farther in, not a bead
+        low = any(v < config.bead_height_m for v in z)
+        return (not low or bool(_bead_zone(lateral, z, y_face, config))), samples
     use = len(face) >= config.near_face_min_points and _bead_seen(lateral, z, face, y_face, config)
     return use, samples
 
