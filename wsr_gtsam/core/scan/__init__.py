@@ -23,7 +23,9 @@ pair's noise, the point landed on the top (its height shifted by a bracket's
 roll) and the neighbour is the face. Every kept point carries a σ
 from its own ray (range noise projected on the lateral direction) and a
 profile bias bound: how far from the face a far point can lie on a bevelled top
-edge or a bead in the glass corner (docs/design.md, Frame dots).
+edge or a bead in the glass corner (docs/design.md, Frame dots). A bead that one
+scan's one or two near rays cannot show is learned across scans (``FrameTop``):
+once seen, near faces are read past it.
 """
 
 from __future__ import annotations
