@@ -322,7 +322,8 @@ class FrameTop:
     the median of the last ``n`` scans that showed it (``value``, NaN before
     the first). ``bead_offset_m`` is where the near face's bead-zone points lie
     against the face above them (m, < 0: inward; NaN: no bead seen), learned
-    from the last ``scan.bead_learn_points`` samples (``rules._learned_bead_offset``).
+    from the last ``scan.bead_learn_points`` samples (``rules._learned_bead_offset``),
+    refreshed every ``scan.bead_learn_min_points // 2`` new ones.
     """
 
     def __init__(self, config: ScanConfig | None = None, n: int = 50) -> None:
@@ -332,6 +333,7 @@ class FrameTop:
         self._bead: deque[float] = deque(maxlen=max(cfg.bead_learn_points, 1))
         self._cfg = cfg
         self._bead_offset = float("nan")
+        self._bead_new = 0  # samples since the learned offset was last refreshed
 
     def update(self, face: FacePoints) -> None:
         """Take the top height ``face`` showed, if it showed one, and its bead samples."""
@@ -340,9 +342,14 @@ class FrameTop:
             self._value = _median_seq(list(self._recent))
         if face.bead_samples_m:
             self._bead.extend(face.bead_samples_m)
-            self._bead_offset = _learned_bead_offset(
-                list(self._bead), self._cfg.bead_learn_min_points
-            )
+            self._bead_new += len(face.bead_samples_m)
+            # refreshed every bead_learn_min_points / 2 new samples: a median of the
+            # whole window each scan would cost as much as the scan's extraction
+            if self._bead_new >= max(1, self._cfg.bead_learn_min_points // 2):
+                self._bead_new = 0
+                self._bead_offset = _learned_bead_offset(
+                    list(self._bead), self._cfg.bead_learn_min_points
+                )
 
     @property
     def value(self) -> float:
