@@ -117,12 +117,8 @@ def test_dark_gasket_world_within_bounds_on_the_paper_body() -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="the near face in full view above an 8 mm gasket on a dark frame: one side "
-    "3.1 mm short (z 2.8: within 3σ, over the 3 mm bound)",
-)
 def test_dark_gasket_world_within_bounds() -> None:
+    """The near face in full view above an 8 mm gasket on a dark frame (the bead learned)."""
     _check(DARK_GASKET)
 
 
