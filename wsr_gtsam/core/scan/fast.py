@@ -348,7 +348,8 @@ class FrameTop:
             if self._bead_new >= max(1, self._cfg.bead_learn_min_points // 2):
                 self._bead_new = 0
                 self._bead_offset = _learned_bead_offset(
-                    list(self._bead), self._cfg.bead_learn_min_points
+                    np.fromiter(self._bead, dtype=np.float64, count=len(self._bead)),
+                    self._cfg.bead_learn_min_points,
                 )
 
     @property

@@ -309,7 +309,7 @@ def _near_bead_face(
     return face, y_face - bead_offset_m, -bead_offset_m
 
 
-def _learned_bead_offset(samples: list[float], min_samples: int) -> float:
+def _learned_bead_offset(samples: FloatArray, min_samples: int) -> float:
     """The bead zone's offset from the face (m, < 0) the samples show; NaN: no bead seen.
 
     ``samples`` are the offsets of recent scans (:func:`_bead_samples`,
@@ -321,8 +321,8 @@ def _learned_bead_offset(samples: list[float], min_samples: int) -> float:
     n = len(samples)
     if n < max(min_samples, 1):
         return float("nan")
-    med = _median_seq(samples)
-    spread = 1.4826 * _median_seq([abs(v - med) for v in samples])
+    med = float(np.median(samples))
+    spread = 1.4826 * float(np.median(np.abs(samples - med)))
     se = 1.2533 * spread / math.sqrt(n)
     return med if med < -max(2.0 * se, _MIN_FACE_TOL_M) else float("nan")
 
