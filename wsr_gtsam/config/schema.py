@@ -325,6 +325,14 @@ class WindowGraphConfig:
     # which only bring the new keyframes near the answer.
     lm_step_tol: float = 1e-5
     stage_lm_step_tol: float = 1e-4
+    # With far_face_offset_inward: the prior of an inward far-face offset F_jc (a bead's
+    # class) is the interval its dots' bounds allow, flat inside, from the face to the
+    # class's mean bound inward (core/window/assemble.py, offset_box): a point at bead
+    # height cannot lie outward of the face, where the frame is solid. Off: the
+    # zero-mean Gaussian, which drops the bound's sign. Off by default: on worlds 0-99
+    # of the random family it fixes the worlds whose few unbounded far dots are biased
+    # and breaks as many whose bead-zone dots are (benchmarks/results/robustness_graph_box.md).
+    far_face_offset_box: bool = False
 
 
 @dataclass(frozen=True)

@@ -24,6 +24,7 @@ from wsr_gtsam.core.geometry import wrap_angle
 from wsr_gtsam.core.window.factors import (
     DotTerm,
     block_factor,
+    bounded_offset_factor,
     dot_summary_factor,
     odometry_factor,
     summary_rows,
@@ -156,9 +157,11 @@ def far_offset_priors(
     edge_of: IntArray,
     also: Sequence[int] = (),
 ) -> gtsam.NonlinearFactorGraph:
-    """Zero-mean priors on the far-face offsets F_jc that dots (or the keys ``also``) use.
+    """Priors on the far-face offsets F_jc that dots (or the keys ``also``) use.
 
-    σ from the scan geometry (``far_offset_sigmas``). An offset no associated
+    A zero-mean Gaussian of σ from the scan geometry (``far_offset_sigmas``); with
+    ``window.far_face_offset_box`` an inward class's (a bead's) is instead flat on
+    the interval its dots' bounds allow (``offset_box``). An offset no associated
     dot uses is not in the graph: the solve leaves it at its value.
     """
     g = gtsam.NonlinearFactorGraph()
@@ -167,13 +170,46 @@ def far_offset_priors(
     sig = far_offset_sigmas(dots.bias, cls, edge_of, model.n_edges, empty)
     on = (cls >= 0) & (edge_of >= 0)
     used = {far_key(int(j), int(c)) for j, c in zip(edge_of[on], cls[on], strict=True)}
+    box = offset_box(dots, config, cls, edge_of) if config.window.far_face_offset_box else {}
     for j in range(model.n_edges):
         for c in range(FAR_CLASSES):
             q = far_key(j, c)
-            if q in used or q in also:
+            if (j, c) in box:
+                g.add(bounded_offset_factor(q, *box[j, c]))
+            elif q in used or q in also:
                 noise = gtsam.noiseModel.Isotropic.Sigma(1, float(sig[j, c]))
                 g.add(gtsam.PriorFactorVector(q, np.zeros(1), noise))
     return g
+
+
+def offset_box(
+    dots: AnchoredDots, config: Config, cls: IntArray, edge_of: IntArray
+) -> dict[tuple[int, int], tuple[float, float, float]]:
+    """``(lo, hi, σ)`` (m) of the box prior of each used inward far-face offset, by ``(j, c)``.
+
+    A dot bounded inward (below ``scan.bead_height_m``: on a bead in the glass
+    corner, or on the face above it) cannot lie outward of the face, where the
+    frame is solid at that height, and lies at most its bound b inside it. So
+    its class's common offset lies in ``[−b̄, 0]`` for the class's mean bound b̄,
+    with no preference inside: whether the frame has a bead, and how far it
+    reaches, nothing in the class says. Beyond the interval, walls as soft as
+    the class's dots place their mean (σ of the mean from the dots' own σ,
+    ``dot_sigmas``, at least ``window.systematic_sigma_m``). Outward bounds (a
+    top, a bevel) keep their zero-mean prior: a point at the top's height may
+    also be a mixed pixel or a ray inside the face, so their sign is no bound.
+    """
+    out: dict[tuple[int, int], tuple[float, float, float]] = {}
+    if dots.bias is None:
+        return out
+    b = np.asarray(dots.bias, dtype=float)
+    sigma = dot_sigmas(dots, config, edge_of)
+    floor = config.window.systematic_sigma_m
+    on = (cls >= 0) & (edge_of >= 0) & (b < 0.0)
+    for j, c in sorted(set(zip(edge_of[on].tolist(), cls[on].tolist(), strict=True))):
+        sel = on & (edge_of == j) & (cls == c)
+        wall = max(float(np.sum(sigma[sel] ** -2.0)) ** -0.5, floor)
+        out[j, c] = (float(np.mean(b[sel])), 0.0, wall)
+    return out
 
 
 def graph_dot_sigma(

@@ -551,3 +551,37 @@ def block_factor(
     return gtsam.CustomFactor(
         gtsam.noiseModel.Unit.Create(b.n_rows), b.keys, partial(block_error, b, model)
     )
+
+
+def bounded_offset_error(
+    key: int,
+    lo: float,
+    hi: float,
+    this: gtsam.CustomFactor,
+    v: gtsam.Values,
+    H: Jacobians,
+) -> FloatArray:
+    """Error of ``bounded_offset_factor``: how far the offset lies outside ``[lo, hi]`` (m).
+
+    On a wall itself the Jacobian is the outside one: an offset that starts there (0, on
+    the face) would otherwise see no wall, and Levenberg–Marquardt's first step along the
+    free face-plus-offset direction could cross it unseen.
+    """
+    f = float(v.atVector(key)[0])
+    e = f - min(max(f, lo), hi)
+    if H is not None:
+        H[0] = np.array([[1.0 if (f <= lo or f >= hi) else 0.0]])
+    return np.array([e])
+
+
+def bounded_offset_factor(key: int, lo: float, hi: float, sigma: float) -> gtsam.CustomFactor:
+    """A flat prior on a 1-vector offset within ``[lo, hi]`` (m), of σ ``sigma`` beyond.
+
+    What a far-face offset's physics says when nothing ranks the values between its
+    bounds (``assemble.offset_box``).
+    """
+    return gtsam.CustomFactor(
+        gtsam.noiseModel.Isotropic.Sigma(1, sigma),
+        [key],
+        partial(bounded_offset_error, key, lo, hi),
+    )
