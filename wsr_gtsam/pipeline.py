@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import logging
+import threading
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from concurrent.futures import ThreadPoolExecutor
@@ -31,7 +32,14 @@ from wsr_gtsam.core.shape import WindowShape, fit_window, fit_window_mc
 from wsr_gtsam.core.window import LoopMeasurement, WindowGraphResult, solve_for_estimator
 from wsr_gtsam.errors import ConfigError, EstimationError, WsrError
 from wsr_gtsam.io.log import LogReader, LogSummary, paused_collector
-from wsr_gtsam.io.results import PlacedDots, ResultPaths, write_result_folder
+from wsr_gtsam.io.results import (
+    PlacedDots,
+    PreparedFiles,
+    ResultPaths,
+    prepare_files,
+    window_validator,
+    write_result_folder,
+)
 from wsr_gtsam.records import Mount, Record, TruePose, WindowTruth
 from wsr_gtsam.types import FloatArray, IntArray
 from wsr_gtsam.viz.background import ReportProcess
@@ -42,6 +50,9 @@ Progress = Callable[[float], None]
 """Called with the fraction (0–1) of the log's time span consumed so far."""
 Stage = Callable[[str], None]
 """Called with the name of each step as it starts (``window graph``, ``writing``, ...)."""
+DotsReady = Callable[[Estimate, dict[str, StageDots]], None]
+"""Called with the final estimate and every stage's frame dots once they exist (before
+the window fits)."""
 FIT_THREADS = 2
 """Threads fitting the stages' windows side by side (measured, EKF and, with the paper
 preset, the optimised stage's Monte-Carlo fit)."""
@@ -189,8 +200,10 @@ def solve_stages(
     *,
     solver: str | None = None,
     stage: Stage | None = None,
+    dots_ready: DotsReady | None = None,
 ) -> tuple[Estimate, dict[str, StageResult], WindowGraphResult | None, dict[str, float]]:
-    """Final batch solve, frame dots of each stage, window fits (and the window graph)."""
+    """Final batch solve, frame dots of each stage, window fits (and the window graph);
+    ``dots_ready`` is told the estimate and the dots before the fits."""
     step = stage or (lambda name: None)
     timings: dict[str, float] = {}
     t = time.perf_counter()
@@ -235,6 +248,8 @@ def solve_stages(
         stages = {s: StageResult(s, None, None, problem) for s in STAGES}
         timings["shape"] = time.perf_counter() - t
         return estimate, stages, window_graph, timings
+    if dots_ready is not None:
+        dots_ready(estimate, dots)
 
     def fit(name: str) -> StageResult:
         sd = dots[name]
@@ -402,9 +417,12 @@ def _optimize_log(
         )
         window_truth = reader.window_truth
     timings["read_and_estimate"] = t_run
+    # the result files' text is made while the windows are fitted
+    files = FilesAhead(truth_arrays(est.truth)) if out_dir is not None else None
     estimate, stages, window_graph, t_solve = solve_stages(
-        est, tracker, config, solver=solver, stage=step
-    )
+        est, tracker, config, solver=solver, stage=step,
+        dots_ready=None if files is None else files.start,
+    )  # fmt: skip
     timings.update(t_solve)
     result = assemble_result(
         str(path),
@@ -424,7 +442,8 @@ def _optimize_log(
     if out_dir is not None:
         t = time.perf_counter()
         step("writing")
-        write_outputs(result, out_dir, rrd=rrd, report=report, renderer=renderer)
+        prepared = None if files is None else files.result()
+        write_outputs(result, out_dir, rrd=rrd, report=report, renderer=renderer, prepared=prepared)
         timings["write"] = time.perf_counter() - t
     elif rrd is not None:
         write_rrd(result, rrd)
@@ -458,14 +477,62 @@ def assemble_result(
         window_graph=window_graph,
         timings_s=timings,
     )
-    if truth:
-        result.truth_poses = (
-            np.array([p.stamp_ns for p in truth], dtype=np.int64),
-            np.array([(p.x, p.y, p.theta) for p in truth], dtype=float),
-        )
+    result.truth_poses = truth_arrays(truth)
     if window_truth is not None or result.truth_poses is not None:
         result.truth_error = truth_errors(result)
     return result
+
+
+def truth_arrays(truth: list[TruePose]) -> tuple[IntArray, FloatArray] | None:
+    """The true poses as (stamps ns, (N, 3) x y θ) arrays; None without any."""
+    if not truth:
+        return None
+    return (
+        np.array([p.stamp_ns for p in truth], dtype=np.int64),
+        np.array([(p.x, p.y, p.theta) for p in truth], dtype=float),
+    )
+
+
+def placed_dots(dots: Mapping[str, StageDots | None]) -> dict[str, PlacedDots]:
+    """The stages' frame dots as ``frame_dots.csv`` holds them (stages without dots left out)."""
+    return {n: PlacedDots.from_anchored(d.dots, d.xy) for n, d in dots.items() if d is not None}
+
+
+class FilesAhead:
+    """The large result files' bytes (``io.results.prepare_files``), made by a thread
+    from the moment the dots exist while the caller fits the windows (Arrow formats
+    without holding the GIL). A failure there is not reported: ``result`` is then None
+    and the files are made, and their errors raised, by the write itself."""
+
+    def __init__(self, truth_poses: tuple[IntArray, FloatArray] | None) -> None:
+        self._truth = truth_poses
+        self._thread: threading.Thread | None = None
+        self._files: PreparedFiles | None = None
+
+    def start(self, estimate: Estimate, dots: dict[str, StageDots]) -> None:
+        """Begin making the files of this final estimate and these dots."""
+        placed = placed_dots({n: dots.get(n) for n in STAGES})
+        self._thread = threading.Thread(
+            target=self._make, args=(estimate, placed), name="wsr-files", daemon=True
+        )
+        self._thread.start()
+
+    def _make(self, estimate: Estimate, placed: dict[str, PlacedDots]) -> None:
+        try:
+            self._files = prepare_files(estimate, placed, self._truth)
+        except WsrError as exc:
+            log.debug("result files made ahead: %s (made when written)", exc)
+        try:
+            window_validator()  # window.json is validated at the write: its validator now
+        except ImportError as exc:
+            log.debug("window.json validator: %s (reported when written)", exc)
+
+    def result(self) -> PreparedFiles | None:
+        """Wait for the files (None if they were not started or failed)."""
+        if self._thread is None:
+            return None
+        self._thread.join()
+        return self._files
 
 
 def truth_errors(result: RunResult) -> dict[str, StageError]:
@@ -546,11 +613,13 @@ def write_outputs(
     rrd: str | Path | None = None,
     report: bool = True,
     renderer: ReportProcess | None = None,
+    prepared: PreparedFiles | None = None,
 ) -> ResultPaths:
     """Write the result folder (docs/design.md, Outputs), and the ``.rrd`` when asked.
 
     With a ``renderer``, ``report.png`` is drawn by its process while the other files
-    are written; without one, here after them."""
+    are written; without one, here after them. ``prepared``: the files' bytes made
+    ahead of time from this result (``FilesAhead``)."""
     extra: dict[str, Callable[[Path], object]] = {}
     pending = None
     if report and renderer is not None:
@@ -559,7 +628,7 @@ def write_outputs(
     elif report:
         extra["report.png"] = lambda p: write_report(result, p)
     try:
-        paths = _write_folder(result, out_dir, extra)
+        paths = _write_folder(result, out_dir, extra, prepared)
     except BaseException:
         if pending is not None:
             pending.discard()
@@ -571,13 +640,12 @@ def write_outputs(
 
 
 def _write_folder(
-    result: RunResult, out_dir: str | Path, extra: Mapping[str, Callable[[Path], object]]
+    result: RunResult,
+    out_dir: str | Path,
+    extra: Mapping[str, Callable[[Path], object]],
+    prepared: PreparedFiles | None = None,
 ) -> ResultPaths:
-    dots = {
-        name: PlacedDots.from_anchored(s.dots.dots, s.dots.xy)
-        for name, s in result.stages.items()
-        if s.dots is not None
-    }
+    dots = placed_dots({name: s.dots for name, s in result.stages.items()})
     return write_result_folder(
         out_dir,
         estimate=result.estimate,
@@ -590,4 +658,5 @@ def _write_folder(
         source=result.source,
         calibration=result.calibration(),
         extra=extra,
+        prepared=prepared,
     )

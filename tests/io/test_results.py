@@ -22,6 +22,7 @@ from wsr_gtsam.errors import ResultError
 from wsr_gtsam.io.results import (
     PlacedDots,
     format_tum,
+    prepare_files,
     read_frame_dots,
     read_result_folder,
     read_tum,
@@ -312,6 +313,36 @@ def test_result_folder_round_trip(tmp_path: Path) -> None:
         assert np.isnan(shape.sides_std_m[1])
         assert np.isnan(shape.heading_std_rad)  # not estimated: null, read back as NaN
     assert back.truth_corners is not None and back.truth_corners.shape == (4, 2)
+
+
+@pytest.mark.parametrize("with_truth", [True, False])
+def test_prepared_files_write_the_same_bytes(tmp_path: Path, with_truth: bool) -> None:
+    """``prepare_files`` ahead of the write gives the folder the write would make itself."""
+    e = make_estimate(40)
+    dots = {"measured": make_dots(5), "ekf": make_dots(6, seed=1), "optimized": make_dots(7, 2)}
+    truth_poses = (e.stamps_ns + 3, e.optimized + 1e-3) if with_truth else None
+    common = {
+        "estimate": e,
+        "dots_by_stage": dots,
+        "shapes_by_stage": {"measured": FakeShape(), "ekf": "none", "optimized": FakeShape()},
+        "config": default_config(),
+        "truth_poses": truth_poses,
+    }
+    write_result_folder(tmp_path / "a", **common)  # type: ignore[arg-type]
+    prepared = prepare_files(e, dots, truth_poses)
+    write_result_folder(tmp_path / "b", prepared=prepared, **common)  # type: ignore[arg-type]
+    names = sorted(f.name for f in (tmp_path / "a").iterdir())
+    assert names == sorted(f.name for f in (tmp_path / "b").iterdir())
+    assert ("truth.tum" in names) == with_truth
+    for name in names:
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
+
+
+def test_prepare_files_raises_where_the_write_would() -> None:
+    bad = make_dots(4)
+    bad.xy[1, 0] = np.nan
+    with pytest.raises(ResultError, match="not finite"):
+        prepare_files(make_estimate(), {"ekf": bad})
 
 
 def test_failure_leaves_existing_folder_untouched(tmp_path: Path) -> None:

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from tests.io.test_frame_dots_writer import _row_by_row  # the writer before format_rows
 from wsr_gtsam.io import text
 from wsr_gtsam.io.results import TUM_HEADER, PlacedDots, format_tum, write_frame_dots
-from wsr_gtsam.io.text import ZeroPadded, format_rows
+from wsr_gtsam.io.text import ZeroPadded, format_rows, format_rows_bytes
 
 finite = st.floats(allow_nan=False, allow_infinity=False)
 # magnitudes where Arrow's text and repr's part ways, and their neighbours
@@ -52,6 +52,8 @@ def test_edge_values_and_many_magnitudes(path_kind: str) -> None:
     pad = rng.integers(0, 10**9, len(x))
     got = format_rows(["a", x, ";", k, "|", ZeroPadded(pad, 9)])
     assert got == _reference(x, k, pad)
+    raw = format_rows_bytes(["a", x, ";", k, "|", ZeroPadded(pad, 9)])
+    assert raw == _reference(x, k, pad).encode("utf-8")
 
 
 @settings(max_examples=40, deadline=None)

@@ -43,7 +43,7 @@ from wsr_gtsam.config import Config, dump_config, load_config
 from wsr_gtsam.core.estimate import Calibration, Estimate, Loop
 from wsr_gtsam.core.metrics import STAGES, StageError, WindowShapeLike
 from wsr_gtsam.errors import ConfigError, ResultError
-from wsr_gtsam.io.text import Column, ZeroPadded, format_rows
+from wsr_gtsam.io.text import Column, ZeroPadded, format_rows, format_rows_bytes
 from wsr_gtsam.records import WindowTruth
 from wsr_gtsam.types import FloatArray, IntArray
 
@@ -293,32 +293,67 @@ def read_tum(path: str | Path) -> tuple[IntArray, FloatArray]:
 def write_frame_dots(path: str | Path, dots_by_stage: Mapping[str, DotsLike]) -> Path:
     """Write ``frame_dots.csv`` (header ``stage,stamp_ns,keyframe,side,x,y``; odom, m)."""
     p = Path(path)
-    with p.open("w", encoding="utf-8", newline="") as f:
-        w = csv.writer(f, lineterminator="\n")
-        w.writerow(DOTS_HEADER)
-        for stage, d in dots_by_stage.items():
-            xy = np.asarray(d.xy, dtype=float).reshape(-1, 2)
-            st = np.asarray(d.stamps_ns, dtype=np.int64)
-            kf = np.asarray(d.keyframe, dtype=np.int64)
-            sd = np.asarray(d.side, dtype=np.int64)
-            if not (len(st) == len(kf) == len(sd) == len(xy)):
-                raise ResultError(
-                    f"{p}: stage {stage!r}: dots have {len(xy)} points, {len(st)} stamps, "
-                    f"{len(kf)} keyframes and {len(sd)} sides"
-                )
-            if not np.all(np.isfinite(xy)):
-                raise ResultError(f"{p}: stage {stage!r}: a frame dot is not finite")
-            # The rows csv.writer would write (numbers never need quoting): str of the
-            # integers, repr of the floats (shortest round-trip form)
-            lead = io.StringIO()
-            csv.writer(lead, lineterminator="").writerow((stage, ""))
-            if len(xy):
-                f.write(
-                    format_rows(
-                        [lead.getvalue(), st, ",", kf, ",", sd, ",", xy[:, 0], ",", xy[:, 1]]
-                    )
-                )
+    try:
+        data = frame_dots_bytes(dots_by_stage)
+    except ResultError as exc:
+        raise ResultError(f"{p}: {exc}") from None
+    p.write_bytes(data)
     return p
+
+
+def frame_dots_bytes(dots_by_stage: Mapping[str, DotsLike]) -> bytes:
+    """The bytes of ``frame_dots.csv`` (what ``write_frame_dots`` writes), UTF-8."""
+    head = io.StringIO()
+    csv.writer(head, lineterminator="\n").writerow(DOTS_HEADER)
+    parts = [head.getvalue().encode("utf-8")]
+    for stage, d in dots_by_stage.items():
+        xy = np.asarray(d.xy, dtype=float).reshape(-1, 2)
+        st = np.asarray(d.stamps_ns, dtype=np.int64)
+        kf = np.asarray(d.keyframe, dtype=np.int64)
+        sd = np.asarray(d.side, dtype=np.int64)
+        if not (len(st) == len(kf) == len(sd) == len(xy)):
+            raise ResultError(
+                f"stage {stage!r}: dots have {len(xy)} points, {len(st)} stamps, "
+                f"{len(kf)} keyframes and {len(sd)} sides"
+            )
+        if not np.all(np.isfinite(xy)):
+            raise ResultError(f"stage {stage!r}: a frame dot is not finite")
+        # The rows csv.writer would write (numbers never need quoting): str of the
+        # integers, repr of the floats (shortest round-trip form)
+        lead = io.StringIO()
+        csv.writer(lead, lineterminator="").writerow((stage, ""))
+        if len(xy):
+            parts.append(
+                format_rows_bytes(
+                    [lead.getvalue(), st, ",", kf, ",", sd, ",", xy[:, 0], ",", xy[:, 1]]
+                )
+            )
+    return b"".join(parts)
+
+
+@dataclass(frozen=True)
+class PreparedFiles:
+    """The large result files' bytes, made ahead of ``write_result_folder`` (e.g. while
+    the caller still fits windows): ``frame_dots.csv`` and the TUM files by stage
+    (``measured``, ``ekf``, ``optimized`` and, with ground truth, ``truth``)."""
+
+    frame_dots_csv: bytes
+    tums: Mapping[str, bytes]
+
+
+def prepare_files(
+    estimate: Estimate,
+    dots_by_stage: Mapping[str, DotsLike],
+    truth_poses: tuple[npt.ArrayLike, npt.ArrayLike] | None = None,
+) -> PreparedFiles:
+    """The bytes ``write_result_folder`` writes for these dots, poses and true poses
+    (raises ``ResultError`` where it would; it then names the file)."""
+    tums = {st: format_tum(estimate.stamps_ns, getattr(estimate, st)) for st in STAGES}
+    if truth_poses is not None:
+        tums["truth"] = format_tum(*truth_poses)
+    return PreparedFiles(
+        frame_dots_bytes(dots_by_stage), {k: v.encode("utf-8") for k, v in tums.items()}
+    )
 
 
 def read_frame_dots(path: str | Path) -> dict[str, PlacedDots]:
@@ -561,11 +596,20 @@ def window_schema() -> dict[str, Any]:
     return schema
 
 
-def validate_window(doc: Any, where: str = "window.json") -> None:
-    """Raise ``ResultError`` naming the first offending key when ``doc`` breaks the schema."""
+@cache
+def window_validator() -> Any:
+    """The ``window.json`` schema's validator (made once: importing jsonschema and
+    building it costs a few tenths of a second, which a caller may pay ahead of time)."""
     import jsonschema  # imported here: only result checking needs it
 
-    validator = jsonschema.Draft202012Validator(window_schema())
+    return jsonschema.Draft202012Validator(window_schema())
+
+
+def validate_window(doc: Any, where: str = "window.json") -> None:
+    """Raise ``ResultError`` naming the first offending key when ``doc`` breaks the schema."""
+    import jsonschema
+
+    validator = window_validator()
     # best_match descends into oneOf branches, so the message names the deepest key
     e = jsonschema.exceptions.best_match(validator.iter_errors(doc))
     if e is not None:
@@ -649,6 +693,7 @@ def write_result_folder(
     source: str | None = None,
     calibration: Calibration | None = None,
     extra: Mapping[str, Callable[[Path], object]] | None = None,
+    prepared: PreparedFiles | None = None,
 ) -> ResultPaths:
     """Write the whole result folder; on any failure nothing in ``out_dir`` changes.
 
@@ -656,7 +701,9 @@ def write_result_folder(
     window or to a message saying why there is none. ``truth_poses`` =
     ``(stamps_ns, (N, 3) poses)`` adds ``truth.tum``. ``extra`` maps further
     file names (e.g. ``report.png``) to callables that write that file to the
-    path they are given, so they take part in the all-or-nothing write.
+    path they are given, so they take part in the all-or-nothing write. ``prepared``
+    holds the bytes ``prepare_files`` made of these same dots and poses: written as
+    they are instead of formatted here.
     """
     out = Path(out_dir)
     created = not out.exists()
@@ -693,6 +740,9 @@ def write_result_folder(
             names["truth_tum"] = "truth.tum"
             tums["truth_tum"] = truth_poses
         for key, (stamps, poses) in tums.items():
+            if prepared is not None:
+                (tmp / names[key]).write_bytes(prepared.tums[key.removesuffix("_tum")])
+                continue
             try:
                 text = format_tum(stamps, poses)
             except ResultError as exc:
@@ -701,7 +751,10 @@ def write_result_folder(
         unknown = set(dots_by_stage) - set(STAGES)
         if unknown:
             raise ResultError(f"frame_dots.csv: unknown stage(s) {sorted(unknown)}")
-        write_frame_dots(tmp / names["frame_dots_csv"], dots_by_stage)
+        if prepared is not None:
+            (tmp / names["frame_dots_csv"]).write_bytes(prepared.frame_dots_csv)
+        else:
+            write_frame_dots(tmp / names["frame_dots_csv"], dots_by_stage)
         dump_config(config, tmp / names["config_toml"])
         extra_names: dict[str, str] = {}
         for fname, writer in (extra or {}).items():

@@ -81,7 +81,7 @@ def _arrow_floats(a: npt.NDArray[Any]) -> pa.Array:
     return text
 
 
-def _arrow_rows(columns: Sequence[Column], lo: int, hi: int) -> str:
+def _arrow_rows(columns: Sequence[Column], lo: int, hi: int) -> bytes:
     import pyarrow as pa
     import pyarrow.compute as pc
 
@@ -99,7 +99,7 @@ def _arrow_rows(columns: Sequence[Column], lo: int, hi: int) -> str:
     line = pc.binary_join_element_wise(*parts, "\n", "")  # each row ends with a newline
     line = pa.concat_arrays([line])  # a fresh array: offset 0, its text from byte 0
     end = int(np.frombuffer(line.buffers()[1], dtype=np.int32)[len(line)])
-    text: str = line.buffers()[2].slice(0, end).to_pybytes().decode("utf-8")
+    text: bytes = line.buffers()[2].slice(0, end).to_pybytes()
     return text
 
 
@@ -109,6 +109,18 @@ def format_rows(columns: Sequence[Column]) -> str:
 
     Array columns must have one entry per row (a float or integer dtype); put the
     separators in as ``str`` columns. Negative ``ZeroPadded`` values are not supported."""
+    text = _format(columns)
+    return text if isinstance(text, str) else text.decode("utf-8")
+
+
+def format_rows_bytes(columns: Sequence[Column]) -> bytes:
+    """``format_rows(columns)`` encoded as UTF-8, without the text in between (a large
+    file's bytes go from Arrow's buffer to the file)."""
+    text = _format(columns)
+    return text.encode("utf-8") if isinstance(text, str) else text
+
+
+def _format(columns: Sequence[Column]) -> str | bytes:
     arrays = [c for c in columns if not isinstance(c, str)]
     if not arrays:
         raise ValueError("format_rows: at least one array column is needed")
@@ -120,6 +132,6 @@ def format_rows(columns: Sequence[Column]) -> str:
             raise ValueError("format_rows: a zero-padded column has a negative value")
     if n * len(arrays) < ARROW_MIN_VALUES:
         return _python_rows(columns, n)
-    return "".join(
+    return b"".join(
         _arrow_rows(columns, lo, min(n, lo + CHUNK_ROWS)) for lo in range(0, n, CHUNK_ROWS)
     )
