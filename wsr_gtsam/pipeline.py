@@ -417,12 +417,25 @@ def _optimize_log(
         )
         window_truth = reader.window_truth
     timings["read_and_estimate"] = t_run
-    # the result files' text is made while the windows are fitted
-    files = FilesAhead(truth_arrays(est.truth)) if out_dir is not None else None
+    # the result files' text is made, and the report begun, while the windows are fitted
+    truth_poses = truth_arrays(est.truth)
+    files = FilesAhead(truth_poses) if out_dir is not None else None
+
+    def dots_ready(estimate: Estimate, dots: dict[str, StageDots]) -> None:
+        if files is not None:
+            files.start(estimate, dots)
+        if renderer is not None and report:
+            renderer.begin(
+                estimate,
+                dots_by_stage={n: dots[n].xy for n in STAGES if n in dots},
+                truth_corners=None if window_truth is None else np.array(window_truth.corners),
+                truth_poses=truth_poses,
+                title=_report_title(str(path), config),
+            )
+
     estimate, stages, window_graph, t_solve = solve_stages(
-        est, tracker, config, solver=solver, stage=step,
-        dots_ready=None if files is None else files.start,
-    )  # fmt: skip
+        est, tracker, config, solver=solver, stage=step, dots_ready=dots_ready
+    )
     timings.update(t_solve)
     result = assemble_result(
         str(path),
@@ -594,8 +607,12 @@ def _report_args(result: RunResult) -> dict[str, Any]:
         "shapes_by_stage": result.shapes(),
         "truth_corners": None if result.truth is None else np.array(result.truth.corners),
         "truth_poses": result.truth_poses,
-        "title": f"{Path(result.source).name} — preset {result.config.preset}",
+        "title": _report_title(result.source, result.config),
     }
+
+
+def _report_title(source: str, config: Config) -> str:
+    return f"{Path(source).name} — preset {config.preset}"
 
 
 def write_report(result: RunResult, path: str | Path) -> Path:

@@ -10,7 +10,7 @@ import pytest
 
 from tests.viz.test_report import SHAPE, lap
 from wsr_gtsam.viz.background import ReportProcess
-from wsr_gtsam.viz.report import render_report
+from wsr_gtsam.viz.report import ReportDraft, render_report
 
 
 def _args() -> dict[str, object]:
@@ -47,6 +47,43 @@ def test_the_report_process_draws_the_same_image(tmp_path: Path) -> None:
     assert there.is_file()
     assert np.array_equal(_pixels(here), _pixels(there))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["here.png", "there.png"]
+
+
+def test_a_draft_drawn_in_two_steps_is_the_same_image(tmp_path: Path) -> None:
+    args = _args()
+    here = render_report(tmp_path / "here.png", **args)  # type: ignore[arg-type]
+    a = dict(args)
+    shapes = a.pop("shapes_by_stage")
+    draft = ReportDraft(**a)  # type: ignore[arg-type]
+    two = draft.finish(tmp_path / "two.png", shapes)  # type: ignore[arg-type]
+    assert here.read_bytes() == two.read_bytes()
+
+
+def test_a_report_begun_early_in_the_process_is_the_same_image(tmp_path: Path) -> None:
+    args = _args()
+    here = render_report(tmp_path / "here.png", **args)  # type: ignore[arg-type]
+    with ReportProcess() as rp:
+        a = dict(args)
+        e = a.pop("estimate")
+        early = {k: a[k] for k in ("dots_by_stage", "truth_corners", "truth_poses", "title")}
+        rp.begin(e, **early)  # type: ignore[arg-type]
+        pending = rp.start(e, **a)  # type: ignore[arg-type]
+        there = pending.finish(tmp_path / "there.png")
+    assert np.array_equal(_pixels(here), _pixels(there))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["here.png", "there.png"]
+
+
+def test_a_process_dead_after_begin_draws_here(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    args = _args()
+    rp = _dead()
+    a = dict(args)
+    e = a.pop("estimate")
+    rp.begin(e, dots_by_stage=a["dots_by_stage"], title="background")  # type: ignore[arg-type]
+    out = rp.start(e, **a).finish(tmp_path / "report.png")  # type: ignore[arg-type]
+    assert out.is_file() and "drawing the report here" in caplog.text
+    assert np.array_equal(_pixels(out), _pixels(render_report(tmp_path / "r.png", **args)))  # type: ignore[arg-type]
 
 
 def _dead() -> ReportProcess:

@@ -2,7 +2,9 @@
 
 The process is started when a run begins: it imports matplotlib and draws a small
 warm-up figure (fonts loaded, caches filled) on another core while the log is read
-and solved. When the result is ready, ``start`` hands it the figure's data (plain
+and solved. As soon as the poses and dots are final, ``begin`` may hand it those: it
+draws Figures 12–14 while the caller still fits the windows (``viz.report.ReportDraft``).
+When the result is ready, ``start`` hands it the rest of the figure's data (plain
 arrays; no GTSAM, SciPy or fitted-shape classes to import there) and it draws
 ``report.png`` into a private folder while the caller writes the other result files;
 ``Pending.finish`` waits for it and moves the file into place. The image is the one
@@ -26,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from wsr_gtsam.core.metrics import WindowShapeLike
 from wsr_gtsam.errors import ResultError, WsrError
@@ -93,28 +96,47 @@ def _render(path: str, args: dict[str, Any]) -> str:
     return str(render_report(path, **args, blank=blank))
 
 
+def _begin(args: dict[str, Any]) -> Any:
+    from wsr_gtsam.viz.report import ReportDraft
+
+    blank = _BLANK.pop() if _BLANK else None
+    return ReportDraft(**args, blank=blank)
+
+
 class Pending:
     """One report being drawn into a private folder; ``finish`` puts it at its path."""
 
     def __init__(
-        self, proc: subprocess.Popen[bytes] | None, folder: Path, args: dict[str, Any]
+        self,
+        proc: subprocess.Popen[bytes] | None,
+        folder: Path,
+        args: dict[str, Any],
+        begun: threading.Thread | None = None,
     ) -> None:
         self._folder = folder
         self._args = args
         self._reply: tuple[bytes, bytes] | None = None
         self._thread: threading.Thread | None = None
         if proc is not None:
-            request = pickle.dumps((str(folder / REPORT_NAME), args))
+            path = str(folder / REPORT_NAME)
+            if begun is not None:  # the process has the rest: only the windows are new
+                request = pickle.dumps(("finish", path, args["shapes_by_stage"]))
+            else:
+                request = pickle.dumps(("draw", path, args))
             self._thread = threading.Thread(
-                target=self._talk, args=(proc, request), name="wsr-report", daemon=True
+                target=self._talk, args=(proc, request, begun), name="wsr-report", daemon=True
             )
             self._thread.start()
         self._proc = proc
 
-    def _talk(self, proc: subprocess.Popen[bytes], request: bytes) -> None:
+    def _talk(
+        self, proc: subprocess.Popen[bytes], request: bytes, begun: threading.Thread | None
+    ) -> None:
+        if begun is not None:
+            begun.join()  # the first part is in the pipe (or failed: then so does this)
         try:
             self._reply = proc.communicate(request)
-        except OSError as exc:  # the process is gone: finish() draws here
+        except (OSError, ValueError) as exc:  # the process is gone: finish() draws here
             log.debug("report process: %s", exc)
 
     def _drawn(self) -> bool:
@@ -163,6 +185,7 @@ class ReportProcess:
 
     def __init__(self) -> None:
         self._proc: subprocess.Popen[bytes] | None = None
+        self._begun: threading.Thread | None = None
         env = dict(os.environ)
         # the child imports this copy of the package, wherever it was found
         root = str(Path(__file__).resolve().parents[2])
@@ -178,6 +201,29 @@ class ReportProcess:
         except OSError as exc:
             log.warning("cannot start the report process (%s); drawing in this one", exc)
 
+    def begin(
+        self,
+        estimate: object,
+        *,
+        dots_by_stage: Mapping[str, FloatArray],
+        truth_corners: FloatArray | None = None,
+        truth_poses: tuple[npt.ArrayLike, npt.ArrayLike] | None = None,
+        title: str | None = None,
+    ) -> None:
+        """Hand the process the report's final poses and dots, to draw what does not show
+        the windows (``ReportDraft``) while they are fitted; ``start`` must then be given
+        the same data. Sent by a thread: the process may still be warming up."""
+        if self._proc is None or self._begun is not None or self._proc.stdin is None:
+            return
+        dots, truth = plotted(dots_by_stage, truth_poses)
+        args = {"estimate": estimate, "dots_by_stage": dots, "truth_poses": truth}
+        args |= {"truth_corners": truth_corners, "title": title}
+        request = pickle.dumps(("begin", args))
+        self._begun = threading.Thread(
+            target=_send, args=(self._proc, request), name="wsr-report-begin", daemon=True
+        )
+        self._begun.start()
+
     def start(
         self,
         estimate: object,
@@ -186,8 +232,9 @@ class ReportProcess:
         shapes_by_stage: Mapping[str, WindowShapeLike | str | None],
         **kwargs: Any,
     ) -> Pending:
-        """Begin drawing the report of ``estimate`` (``render_report``'s arguments);
-        one report per process."""
+        """Begin drawing the report of ``estimate`` (``render_report``'s arguments; after
+        ``begin``, the same estimate, dots and truth as it was given); one report per
+        process."""
         # only what the report draws crosses the pipe: not every dot and true pose
         dots, truth = plotted(dots_by_stage, kwargs.pop("truth_poses", None))
         args: dict[str, Any] = {
@@ -199,13 +246,17 @@ class ReportProcess:
         }
         folder = Path(tempfile.mkdtemp(prefix="wsr-report-"))
         proc, self._proc = self._proc, None
-        return Pending(proc, folder, args)
+        begun, self._begun = self._begun, None
+        return Pending(proc, folder, args, begun)
 
     def close(self) -> None:
         """End a process that was never given a report (e.g. the run failed)."""
         if self._proc is not None:
             proc, self._proc = self._proc, None
             proc.kill()
+            if self._begun is not None:
+                self._begun.join()
+                self._begun = None
             proc.communicate()
 
     def __enter__(self) -> ReportProcess:
@@ -215,16 +266,39 @@ class ReportProcess:
         self.close()
 
 
+def _send(proc: subprocess.Popen[bytes], request: bytes) -> None:
+    """Write the first part of a request to the process (a dead one is found by the rest)."""
+    assert proc.stdin is not None
+    try:
+        proc.stdin.write(request)
+        proc.stdin.flush()
+    except (OSError, ValueError) as exc:
+        log.debug("report process: %s", exc)
+
+
 def main() -> None:
-    """The report process: warm up, read one pickled request on stdin, draw it, answer
+    """The report process: warm up, read a pickled request on stdin — ``("draw", path,
+    args)``, or ``("begin", args)`` then ``("finish", path, shapes)`` — draw it, answer
     ``("ok", path)`` or ``("error", message)`` on stdout; end of input ends it."""
     _warm_up()
     try:
-        path, args = pickle.load(sys.stdin.buffer)
+        request = pickle.load(sys.stdin.buffer)
+        draft = None
+        if request[0] == "begin":
+            try:
+                draft = _begin(request[1])
+            except WsrError as exc:
+                draft = exc
+            request = pickle.load(sys.stdin.buffer)
     except EOFError:
         return
     try:
-        reply: tuple[str, str] = ("ok", _render(path, args))
+        if isinstance(draft, WsrError):
+            raise draft
+        if draft is not None:
+            reply: tuple[str, str] = ("ok", str(draft.finish(request[1], request[2])))
+        else:
+            reply = ("ok", _render(request[1], request[2]))
     except WsrError as exc:
         reply = ("error", str(exc))
     sys.stdout.buffer.write(pickle.dumps(reply))

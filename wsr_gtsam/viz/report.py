@@ -44,6 +44,7 @@ from wsr_gtsam.viz.subsample import MAX_PLOTTED_DOTS, MAX_PLOTTED_TRUTH, plotted
 __all__ = [
     "MAX_PLOTTED_DOTS",
     "MAX_PLOTTED_TRUTH",
+    "ReportDraft",
     "blank_report",
     "build_report",
     "plotted",
@@ -205,31 +206,24 @@ def blank_report() -> tuple[Figure, list[Axes]]:
     return fig, axes
 
 
-def build_report(
-    estimate: Estimate,
-    *,
-    dots_by_stage: Mapping[str, object] | None = None,
-    shapes_by_stage: Mapping[str, WindowShapeLike | str | None] | None = None,
-    truth_corners: npt.ArrayLike | None = None,
-    truth_poses: tuple[npt.ArrayLike, npt.ArrayLike] | None = None,
-    title: str | None = None,
-    blank: tuple[Figure, list[Axes]] | None = None,
-) -> Figure:
-    """The report figure. ``dots_by_stage`` values are (N, 2) arrays or objects with ``.xy``;
-    ``blank`` is an unused ``blank_report()`` to draw on (a new one by default)."""
+def _check_poses(estimate: Estimate) -> None:
     n = estimate.n_keyframes
     for stage in STAGES:
         p = np.asarray(getattr(estimate, stage))
         if p.shape != (n, 3):
             raise ResultError(f"report: {stage} poses must be ({n}, 3), got {p.shape}")
-    dots, truth_poses = plotted(dots_by_stage, truth_poses)
-    shapes = shapes_by_stage or {}
-    fig, axes = blank if blank is not None else blank_report()
-    t0 = int(estimate.stamps_ns[0]) if n else 0
-    t = (np.asarray(estimate.stamps_ns, dtype=np.int64) - t0) / 1e9
-    truth_c = None if truth_corners is None else _closed(truth_corners)
-    stage_dots = {st: dots.get(st, np.zeros((0, 2))) for st in STAGES}
 
+
+def _plan_panels(
+    axes: list[Axes],
+    estimate: Estimate,
+    dots: Mapping[str, np.ndarray],
+    shapes: Mapping[str, WindowShapeLike | str | None],
+    truth_c: np.ndarray | None,
+) -> None:
+    """Figure 11 (a)–(c) and the residual panel (d) on the first four axes."""
+    n = estimate.n_keyframes
+    stage_dots = {st: dots.get(st, np.zeros((0, 2))) for st in STAGES}
     # Figure 11: a common extent for the three panels so they compare by eye
     lo, hi = _extent(estimate, stage_dots, shapes, truth_c)
     pad = 0.08 * max(float(np.max(hi - lo)), 0.1)
@@ -275,8 +269,16 @@ def build_report(
         ax.grid(True, lw=0.3)
         ax.legend(loc="upper right", fontsize=7, markerscale=3)
     _residual_panel(axes[3], stage_dots, shapes, truth_c)
+    _ticks(axes[:4])
 
-    # Figures 12–14: x, y, θ over time
+
+def _time_panels(
+    axes: list[Axes], estimate: Estimate, truth_poses: tuple[np.ndarray, np.ndarray] | None
+) -> None:
+    """Figures 12–14 (x, y, θ over time) on the last three axes."""
+    n = estimate.n_keyframes
+    t0 = int(estimate.stamps_ns[0]) if n else 0
+    t = (np.asarray(estimate.stamps_ns, dtype=np.int64) - t0) / 1e9
     truth_t: np.ndarray | None = None
     truth_p: np.ndarray | None = None
     if truth_poses is not None:
@@ -313,14 +315,99 @@ def build_report(
         ax.set_ylabel(ylabel)
         ax.grid(True, lw=0.3)
         ax.legend(loc="upper left", fontsize=7)
-    for ax in fig.axes:
+    _ticks(axes[4:])
+
+
+def _ticks(axes: list[Axes]) -> None:
+    for ax in axes:
         ax.xaxis.set_major_locator(MaxNLocator(TICKS))
         ax.yaxis.set_major_locator(MaxNLocator(TICKS))
-    loops = len(estimate.loops)
+
+
+def _suptitle(fig: Figure, estimate: Estimate, title: str | None) -> None:
+    n, loops = estimate.n_keyframes, len(estimate.loops)
     fig.suptitle(
         title or f"wsr-gtsam: {n} keyframes, {loops} loop{'s' if loops != 1 else ''}", fontsize=13
     )
+
+
+def build_report(
+    estimate: Estimate,
+    *,
+    dots_by_stage: Mapping[str, object] | None = None,
+    shapes_by_stage: Mapping[str, WindowShapeLike | str | None] | None = None,
+    truth_corners: npt.ArrayLike | None = None,
+    truth_poses: tuple[npt.ArrayLike, npt.ArrayLike] | None = None,
+    title: str | None = None,
+    blank: tuple[Figure, list[Axes]] | None = None,
+) -> Figure:
+    """The report figure. ``dots_by_stage`` values are (N, 2) arrays or objects with ``.xy``;
+    ``blank`` is an unused ``blank_report()`` to draw on (a new one by default)."""
+    _check_poses(estimate)
+    dots, truth = plotted(dots_by_stage, truth_poses)
+    fig, axes = blank if blank is not None else blank_report()
+    truth_c = None if truth_corners is None else _closed(truth_corners)
+    _plan_panels(axes, estimate, dots, shapes_by_stage or {}, truth_c)
+    _time_panels(axes, estimate, truth)
+    _suptitle(fig, estimate, title)
     return fig
+
+
+class ReportDraft:
+    """``report.png`` drawn in two steps: Figures 12–14 as soon as the poses are final,
+    the panels that show the fitted windows once those exist (``finish``).
+
+    The panels do not overlap, and each is drawn onto the same Agg buffer as
+    ``savefig`` would draw it, so the image is ``render_report``'s, pixel for pixel
+    (its PNG written by the same ``imsave`` call)."""
+
+    def __init__(
+        self,
+        estimate: Estimate,
+        *,
+        dots_by_stage: Mapping[str, object] | None = None,
+        truth_corners: npt.ArrayLike | None = None,
+        truth_poses: tuple[npt.ArrayLike, npt.ArrayLike] | None = None,
+        title: str | None = None,
+        blank: tuple[Figure, list[Axes]] | None = None,
+    ) -> None:
+        _check_poses(estimate)
+        self._estimate = estimate
+        self._dots, truth = plotted(dots_by_stage, truth_poses)
+        self._truth_c = None if truth_corners is None else _closed(truth_corners)
+        self._title = title
+        self._fig, self._axes = blank if blank is not None else blank_report()
+        _time_panels(self._axes, estimate, truth)
+        canvas = self._fig.canvas
+        assert isinstance(canvas, FigureCanvasAgg)
+        self._renderer = canvas.get_renderer()
+        self._renderer.clear()
+        self._fig.patch.draw(self._renderer)
+        for ax in self._axes[4:]:
+            ax.draw(self._renderer)
+
+    def finish(
+        self, path: str | Path, shapes_by_stage: Mapping[str, WindowShapeLike | str | None]
+    ) -> Path:
+        """Draw the window panels and the title and write the PNG to ``path``."""
+        import matplotlib.image
+
+        fig = self._fig
+        _plan_panels(self._axes, self._estimate, self._dots, shapes_by_stage, self._truth_c)
+        _suptitle(fig, self._estimate, self._title)
+        for ax in self._axes[:4]:
+            ax.draw(self._renderer)
+        for text in fig.texts:
+            text.draw(self._renderer)
+        p = Path(path)
+        try:
+            matplotlib.image.imsave(
+                p, self._renderer.buffer_rgba(), format="png", origin="upper", dpi=fig.dpi,
+                pil_kwargs={"compress_level": PNG_COMPRESSION},
+            )  # fmt: skip
+        except OSError as exc:
+            raise ResultError(f"{p}: cannot write the report ({exc.strerror})") from None
+        return p
 
 
 def render_report(
