@@ -107,32 +107,3 @@ def test_mount_and_topic_remaps() -> None:
         remap_topics(TopicsConfig(), ["odom"])
     with pytest.raises(ConfigError, match="unknown name 'wheels'"):
         remap_topics(TopicsConfig(), ["wheels=/x"])
-
-
-def test_stage_fits_side_by_side_equal_one_after_another(
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
-    """The stages' windows fitted in threads are those fitted one at a time, to the bit
-    (paper preset: the optimised stage's Monte-Carlo fit runs beside the others)."""
-    import dataclasses
-
-    import wsr_gtsam.pipeline as pipeline
-
-    shapes = []
-    for threads in (1, 2):
-        monkeypatch.setattr(pipeline, "FIT_THREADS", threads)
-        result = optimize_log(RECORDING, paper_config(), out_dir=None)
-        shapes.append({n: s.shape for n, s in result.stages.items()})
-    assert shapes[0].keys() == shapes[1].keys()
-    assert any(s is not None for s in shapes[0].values())
-    for name, one in shapes[0].items():
-        two = shapes[1][name]
-        assert (one is None) == (two is None), name
-        if one is None or two is None:
-            continue
-        a, b = dataclasses.asdict(one), dataclasses.asdict(two)
-        for key, value in a.items():
-            if isinstance(value, str):
-                assert value == b[key], key
-            else:
-                assert np.array_equal(np.asarray(value), np.asarray(b[key]), equal_nan=True), key

@@ -14,7 +14,6 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -50,12 +49,9 @@ Progress = Callable[[float], None]
 """Called with the fraction (0–1) of the log's time span consumed so far."""
 Stage = Callable[[str], None]
 """Called with the name of each step as it starts (``window graph``, ``writing``, ...)."""
-DotsReady = Callable[[Estimate, dict[str, StageDots]], None]
-"""Called with the final estimate and every stage's frame dots once they exist (before
-the window fits)."""
-FIT_THREADS = 2
-"""Threads fitting the stages' windows side by side (measured, EKF and, with the paper
-preset, the optimised stage's Monte-Carlo fit)."""
+DotsReady = Callable[[Estimate, dict[str, StageDots], WindowGraphResult | None], None]
+"""Called with the final estimate, every stage's frame dots and the window graph (whose
+window is the optimised stage's; None without one) once they exist (before the fits)."""
 
 
 @dataclass
@@ -249,7 +245,7 @@ def solve_stages(
         timings["shape"] = time.perf_counter() - t
         return estimate, stages, window_graph, timings
     if dots_ready is not None:
-        dots_ready(estimate, dots)
+        dots_ready(estimate, dots, window_graph)
 
     def fit(name: str) -> StageResult:
         sd = dots[name]
@@ -267,11 +263,9 @@ def solve_stages(
             log.info("%s stage: no window: %s", name, exc)  # shown once, by the caller
             return StageResult(name, sd, None, str(exc))
 
-    # The stages' fits are independent and deterministic: threads run them side by side
-    # (NumPy releases the GIL in its loops over the dots), each as it would run alone.
-    with ThreadPoolExecutor(max_workers=FIT_THREADS, thread_name_prefix="wsr-fit") as pool:
-        fits = {name: pool.submit(fit, name) for name in STAGES}
-        stages = {name: fits[name].result() for name in STAGES}
+    # one after another: the result files' thread and the report's process use the other
+    # core meanwhile (fits in threads of their own gained no time; benchmarks/results)
+    stages = {name: fit(name) for name in STAGES}
     same_start(stages)
     timings["shape"] = time.perf_counter() - t
     return estimate, stages, window_graph, timings
@@ -421,7 +415,9 @@ def _optimize_log(
     truth_poses = truth_arrays(est.truth)
     files = FilesAhead(truth_poses) if out_dir is not None else None
 
-    def dots_ready(estimate: Estimate, dots: dict[str, StageDots]) -> None:
+    def dots_ready(
+        estimate: Estimate, dots: dict[str, StageDots], graph: WindowGraphResult | None
+    ) -> None:
         if files is not None:
             files.start(estimate, dots)
         if renderer is not None and report:
@@ -431,6 +427,9 @@ def _optimize_log(
                 truth_corners=None if window_truth is None else np.array(window_truth.corners),
                 truth_poses=truth_poses,
                 title=_report_title(str(path), config),
+                # the window graph's window is the optimised stage's (see the fits)
+                optimized_shape=None if graph is None else graph.shape,
+                optimized_known=graph is not None,
             )
 
     estimate, stages, window_graph, t_solve = solve_stages(

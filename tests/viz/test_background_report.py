@@ -86,6 +86,33 @@ def test_a_process_dead_after_begin_draws_here(
     assert np.array_equal(_pixels(out), _pixels(render_report(tmp_path / "r.png", **args)))  # type: ignore[arg-type]
 
 
+def test_the_residual_panel_drawn_early_is_the_same_image(tmp_path: Path) -> None:
+    args = _args()
+    here = render_report(tmp_path / "here.png", **args)  # type: ignore[arg-type]
+    a = dict(args)
+    shapes = a.pop("shapes_by_stage")
+    draft = ReportDraft(**a, optimized_shape=SHAPE, early_residual=True)  # type: ignore[arg-type]
+    two = draft.finish(tmp_path / "two.png", shapes)  # type: ignore[arg-type]
+    assert here.read_bytes() == two.read_bytes()
+
+
+def test_an_optimised_window_changed_after_begin_is_drawn_here(tmp_path: Path) -> None:
+    import dataclasses
+
+    args = _args()
+    moved = dataclasses.replace(SHAPE, corners=np.asarray(SHAPE.corners) + 0.01)
+    with ReportProcess() as rp:
+        a = dict(args)
+        e = a.pop("estimate")
+        early = {k: a[k] for k in ("dots_by_stage", "truth_corners", "truth_poses", "title")}
+        rp.begin(e, **early, optimized_shape=moved, optimized_known=True)  # type: ignore[arg-type]
+        pending = rp.start(e, **a)  # type: ignore[arg-type]
+        assert pending._proc is None  # the process drew the old window: not asked
+        there = pending.finish(tmp_path / "there.png")
+    here = render_report(tmp_path / "here.png", **args)  # type: ignore[arg-type]
+    assert np.array_equal(_pixels(here), _pixels(there))
+
+
 def _dead() -> ReportProcess:
     rp = ReportProcess()
     assert rp._proc is not None

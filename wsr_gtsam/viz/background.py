@@ -66,6 +66,16 @@ def _plain_shape(shape: WindowShapeLike | str | None) -> ShapeSummary | str | No
     )
 
 
+def _same_shape(a: ShapeSummary | str | None, b: ShapeSummary | str | None) -> bool:
+    """Whether two plain windows (or reasons) draw the same."""
+    if not isinstance(a, ShapeSummary) or not isinstance(b, ShapeSummary):
+        return a == b
+    return a.kind == b.kind and all(
+        np.array_equal(getattr(a, f), getattr(b, f), equal_nan=True)
+        for f in ("corners", "sides_m", "center", "heading_rad", "rms_m")
+    )
+
+
 _BLANK: list[Any] = []  # the report's empty figure, made during the warm-up
 
 
@@ -186,6 +196,7 @@ class ReportProcess:
     def __init__(self) -> None:
         self._proc: subprocess.Popen[bytes] | None = None
         self._begun: threading.Thread | None = None
+        self._early: tuple[ShapeSummary | str | None] | None = None  # begin's optimised window
         env = dict(os.environ)
         # the child imports this copy of the package, wherever it was found
         root = str(Path(__file__).resolve().parents[2])
@@ -209,15 +220,23 @@ class ReportProcess:
         truth_corners: FloatArray | None = None,
         truth_poses: tuple[npt.ArrayLike, npt.ArrayLike] | None = None,
         title: str | None = None,
+        optimized_shape: WindowShapeLike | str | None = None,
+        optimized_known: bool = False,
     ) -> None:
         """Hand the process the report's final poses and dots, to draw what does not show
         the windows (``ReportDraft``) while they are fitted; ``start`` must then be given
-        the same data. Sent by a thread: the process may still be warming up."""
+        the same data. With ``optimized_known``, ``optimized_shape`` is the optimised
+        stage's final window (its residual panel is drawn now; should ``start`` be given
+        another, the report is drawn here instead). Sent by a thread: the process may
+        still be warming up."""
         if self._proc is None or self._begun is not None or self._proc.stdin is None:
             return
         dots, truth = plotted(dots_by_stage, truth_poses)
+        early = _plain_shape(optimized_shape) if optimized_known else None
+        self._early = (early,) if optimized_known else None
         args = {"estimate": estimate, "dots_by_stage": dots, "truth_poses": truth}
         args |= {"truth_corners": truth_corners, "title": title}
+        args |= {"optimized_shape": early, "early_residual": optimized_known}
         request = pickle.dumps(("begin", args))
         self._begun = threading.Thread(
             target=_send, args=(self._proc, request), name="wsr-report-begin", daemon=True
@@ -245,6 +264,12 @@ class ReportProcess:
             **kwargs,
         }
         folder = Path(tempfile.mkdtemp(prefix="wsr-report-"))
+        early, self._early = self._early, None
+        if early is not None and not _same_shape(
+            early[0], args["shapes_by_stage"].get("optimized")
+        ):
+            log.debug("report process: the optimised window changed since begin; drawn here")
+            self.close()
         proc, self._proc = self._proc, None
         begun, self._begun = self._begun, None
         return Pending(proc, folder, args, begun)

@@ -220,8 +220,11 @@ def _plan_panels(
     dots: Mapping[str, np.ndarray],
     shapes: Mapping[str, WindowShapeLike | str | None],
     truth_c: np.ndarray | None,
+    *,
+    residual: bool = True,
 ) -> None:
-    """Figure 11 (a)–(c) and the residual panel (d) on the first four axes."""
+    """Figure 11 (a)–(c) and, with ``residual``, the residual panel (d) on the first four
+    axes."""
     n = estimate.n_keyframes
     stage_dots = {st: dots.get(st, np.zeros((0, 2))) for st in STAGES}
     # Figure 11: a common extent for the three panels so they compare by eye
@@ -268,8 +271,10 @@ def _plan_panels(
             ax.set_ylabel("y (m)")
         ax.grid(True, lw=0.3)
         ax.legend(loc="upper right", fontsize=7, markerscale=3)
-    _residual_panel(axes[3], stage_dots, shapes, truth_c)
-    _ticks(axes[:4])
+    _ticks(axes[:3])
+    if residual:
+        _residual_panel(axes[3], stage_dots, shapes, truth_c)
+        _ticks(axes[3:4])
 
 
 def _time_panels(
@@ -355,7 +360,9 @@ def build_report(
 
 class ReportDraft:
     """``report.png`` drawn in two steps: Figures 12–14 as soon as the poses are final,
-    the panels that show the fitted windows once those exist (``finish``).
+    the panels that show the fitted windows once those exist (``finish``). With
+    ``early_residual``, the residual panel (d), which shows only ``optimized_shape``,
+    is drawn in the first step too; ``finish`` must then be given that same shape.
 
     The panels do not overlap, and each is drawn onto the same Agg buffer as
     ``savefig`` would draw it, so the image is ``render_report``'s, pixel for pixel
@@ -369,10 +376,13 @@ class ReportDraft:
         truth_corners: npt.ArrayLike | None = None,
         truth_poses: tuple[npt.ArrayLike, npt.ArrayLike] | None = None,
         title: str | None = None,
+        optimized_shape: WindowShapeLike | str | None = None,
+        early_residual: bool = False,
         blank: tuple[Figure, list[Axes]] | None = None,
     ) -> None:
         _check_poses(estimate)
         self._estimate = estimate
+        self._early_residual = early_residual
         self._dots, truth = plotted(dots_by_stage, truth_poses)
         self._truth_c = None if truth_corners is None else _closed(truth_corners)
         self._title = title
@@ -383,7 +393,12 @@ class ReportDraft:
         self._renderer = canvas.get_renderer()
         self._renderer.clear()
         self._fig.patch.draw(self._renderer)
-        for ax in self._axes[4:]:
+        if early_residual:  # (d) shows the optimised window only: drawn now when it is final
+            stage_dots = {st: self._dots.get(st, np.zeros((0, 2))) for st in STAGES}
+            shapes = {"optimized": optimized_shape}
+            _residual_panel(self._axes[3], stage_dots, shapes, self._truth_c)
+            _ticks(self._axes[3:4])
+        for ax in self._axes[3:] if early_residual else self._axes[4:]:
             ax.draw(self._renderer)
 
     def finish(
@@ -393,9 +408,13 @@ class ReportDraft:
         import matplotlib.image
 
         fig = self._fig
-        _plan_panels(self._axes, self._estimate, self._dots, shapes_by_stage, self._truth_c)
+        early = self._early_residual
+        _plan_panels(
+            self._axes, self._estimate, self._dots, shapes_by_stage, self._truth_c,
+            residual=not early,
+        )  # fmt: skip
         _suptitle(fig, self._estimate, self._title)
-        for ax in self._axes[:4]:
+        for ax in self._axes[:3] if early else self._axes[:4]:
             ax.draw(self._renderer)
         for text in fig.texts:
             text.draw(self._renderer)
