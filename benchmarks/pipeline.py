@@ -310,6 +310,62 @@ def estimate_main() -> None:
                 )
 
 
+def recording_main() -> None:
+    """``wsr optimize`` on one recording, per code, interleaved repeats (medians).
+
+    ``python -m benchmarks.pipeline recording PATH --compare main=DIR --repeats 3``:
+    each repeat measures every code's read+decode and then its ``wsr optimize`` (both
+    subprocesses), codes in turn; the table gives the medians and the ratios of each
+    repeat's own numbers (CPU: the process and its report process)."""
+    import argparse
+    import statistics
+    import sys
+    import tempfile
+
+    from benchmarks.provenance import code_version
+
+    ap = argparse.ArgumentParser(description="`wsr optimize` on one recording, per code")
+    ap.add_argument("mode", choices=["recording"])
+    ap.add_argument("path")
+    ap.add_argument("--preset", default="default")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--compare", default="", help="NAME=DIR: also the code in DIR")
+    a = ap.parse_args()
+    here = Path(__file__).resolve().parents[1]
+    codes = [(code_version(), here)]
+    if a.compare:
+        name, _, d = a.compare.partition("=")
+        codes.insert(0, (name, Path(d)))
+    path = Path(a.path).resolve()
+    keys = ("index", "read_and_estimate", "solve", "window_graph", "shape", "write")
+    got: dict[str, list[tuple[float, float, float, dict[str, float]]]] = {c: [] for c, _ in codes}
+    with tempfile.TemporaryDirectory() as tmp:
+        for _ in range(a.repeats):
+            for code, d in codes:
+                _rd, rd_cpu = read_decode_with(path, d, sys.executable)
+                wall, stages, _info = run_cli(
+                    path, a.preset, Path(tmp) / "out", d, sys.executable, {}
+                )
+                got[code].append((rd_cpu, wall, stages["cpu"], stages))
+    print(
+        "| code | read+decode CPU s | wall s | process CPU s | CPU / read+decode CPU | "
+        + " | ".join(f"{k} s" for k in keys)
+        + " |"
+    )
+    print("|" + " --- |" * (5 + len(keys)))
+    for code, _ in codes:
+        rows = got[code]
+        med = [statistics.median(r[i] for r in rows) for i in range(3)]
+        ratio = statistics.median(r[2] / r[0] for r in rows)
+        st = [statistics.median(r[3].get(k, 0.0) for r in rows) for k in keys]
+        print(
+            f"| {code} | {med[0]:.2f} | {med[1]:.2f} | {med[2]:.2f} | {ratio:.1f} | "
+            + " | ".join(f"{v:.2f}" for v in st)
+            + " |",
+            flush=True,
+        )
+
+
 def _parse_timings(stdout: str) -> dict[str, float]:
     lines = stdout.splitlines()
     at = next((i for i, ln in enumerate(lines) if ln.startswith("timings:")), None)
@@ -564,5 +620,7 @@ if __name__ == "__main__":
 
     if _sys.argv[1:2] == ["estimate"]:
         estimate_main()
+    elif _sys.argv[1:2] == ["recording"]:
+        recording_main()
     else:
         main()
