@@ -274,8 +274,9 @@ def test_linearised_pose_sigma_matches_a_monte_carlo_of_refits(name: str) -> Non
 def test_rectangle_jacobian_is_the_derivative_of_its_residuals(
     p: tuple[float, float, float, float, float], seed: int
 ) -> None:
-    """The fit's analytic Jacobian against central differences, and its residuals are
-    ``_rect_residuals`` value for value."""
+    """The fit's analytic Jacobian against central differences, its residuals are
+    ``_rect_residuals`` (to rounding), and its per-edge normal equations are the dense
+    ``Jᵀq``, ``Jᵀ diag(h) J`` and that matrix's diagonal."""
     from wsr_gtsam.core.shape import _numeric_jacobian, _rect_residuals, _RectModel
 
     rng = np.random.default_rng(seed)
@@ -283,6 +284,13 @@ def test_rectangle_jacobian_is_the_derivative_of_its_residuals(
     edge = rng.integers(0, 4, 200)
     pp = np.array(p)
     model = _RectModel(xy, edge)
-    assert np.array_equal(model.residuals(pp), _rect_residuals(pp, xy, edge))
+    assert np.allclose(model.residuals(pp), _rect_residuals(pp, xy, edge), rtol=0, atol=1e-12)
     num = _numeric_jacobian(lambda t: _rect_residuals(t, xy, edge), pp, eps=1e-6)
-    assert np.allclose(model.jacobian(pp), num, atol=1e-7)
+    J = model.jacobian(pp)
+    assert np.allclose(J, num, atol=1e-7)
+    q, h = rng.normal(size=200), rng.normal(size=200)
+    hf = np.abs(h)
+    g, H, D = model.normal_equations(pp, q, h, hf)
+    assert np.allclose(g, J.T @ q, rtol=1e-12, atol=1e-10)
+    assert np.allclose(H, (J * h[:, None]).T @ J, rtol=1e-12, atol=1e-10)
+    assert np.allclose(D, np.diag((J * hf[:, None]).T @ J), rtol=1e-12, atol=1e-10)

@@ -181,7 +181,10 @@ def _assign_to_edges(
         ab = b - a
         t = np.clip(((xy - a) @ ab) / max(float(ab @ ab), 1e-300), 0.0, 1.0)
         dist[:, i] = np.linalg.norm(xy - (a + t[:, None] * ab), axis=1)
-    k = np.argmin(dist, axis=1)
+    best = dist.min(axis=1)
+    # A dot beyond a corner is equally far from both of its edges; rounding (a + 1·ab
+    # against b) must not decide, so near-equal distances go to the lower edge index.
+    k = np.argmax(dist <= best[:, None] + 1e-12, axis=1)
     return k, dist[np.arange(len(xy)), k]
 
 

@@ -374,23 +374,33 @@ def _extract_lines(xy: FloatArray, config: ShapeConfig) -> list[_Edge]:
     alive = np.ones(len(pts), dtype=bool)
     edges: list[_Edge] = []
     min_support = max(int(config.min_edge_m / cell * 0.5), 5)
+    # Which thinned dots lie in each candidate's band, once: a round removes dots and
+    # candidates, so its band counts are these rows and columns, summed again.
+    t_full = np.stack([np.cos(alpha[cand]), np.sin(alpha[cand])], axis=1)
+    # Distance across each candidate's line: (p − c) × t = Δx·t_y − Δy·t_x.
+    in_band = np.empty((len(cand), len(pts)), dtype=bool)
+    for lo in range(0, len(cand), 32):  # blocks of candidates that stay in cache
+        c_blk, t_blk = cand[lo : lo + 32], t_full[lo : lo + 32]
+        dx = pts[:, 0][None, :] - pts[c_blk, 0][:, None]
+        dx *= t_blk[:, 1:2]
+        dy = pts[:, 1][None, :] - pts[c_blk, 1][:, None]
+        dy *= t_blk[:, 0:1]
+        dx -= dy
+        np.less_equal(np.abs(dx, out=dx), band, out=in_band[lo : lo + 32])
+    row = np.arange(len(cand))  # each remaining candidate's row of in_band
+    n_in_band = in_band.sum(axis=1)  # over the alive dots
     for _ in range(24):
         idx = np.flatnonzero(alive)
         if len(idx) < min_support or len(cand) == 0:
             break
         best: tuple[int, int, IntArray] | None = None
         # Band counts of all candidates at once; run lengths only for the top few.
-        t_all = np.stack([np.cos(alpha[cand]), np.sin(alpha[cand])], axis=1)
-        # Distance across each candidate's line: (p − c) × t = Δx·t_y − Δy·t_x.
-        dx = pts[idx, 0][None, :] - pts[cand, 0][:, None]
-        dy = pts[idx, 1][None, :] - pts[cand, 1][:, None]
-        on_all = np.abs(dx * t_all[:, 1:2] - dy * t_all[:, 0:1]) <= band
-        counts = on_all.sum(axis=1)
+        counts = n_in_band[row]
         for ci in np.argsort(-counts, kind="stable")[:8]:
             if counts[ci] < min_support:
                 break
-            c, t, on = cand[ci], t_all[ci], on_all[ci]
-            sel = idx[on]
+            c, t = cand[ci], t_full[row[ci]]
+            sel = idx[in_band[row[ci], idx]]
             s_on = (pts[sel] - pts[c]) @ t
             srt = np.sort(s_on)
             cuts = np.flatnonzero(np.diff(srt) > config.min_edge_m)
@@ -406,7 +416,9 @@ def _extract_lines(xy: FloatArray, config: ShapeConfig) -> list[_Edge]:
         run = best[2]
         phi, rho, s0, s1 = _line_fit(pts[run])
         alive[run] = False
-        cand = cand[alive[cand]]
+        n_in_band -= in_band[:, run].sum(axis=1)
+        keep = alive[cand]
+        cand, row = cand[keep], row[keep]
         if s1 - s0 >= config.min_edge_m:
             edges.append(_make_edge(phi, rho, s0, s1, len(run)))
     return edges

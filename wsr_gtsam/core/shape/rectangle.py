@@ -56,15 +56,36 @@ class _RectModel:
     ``∂r/∂(c_x, c_y, φ, a, b)`` is ``(−σc, −σs, σv, −1, 0)`` on edges 1, 3 and
     ``(σs, −σc, −σu, 0, −1)`` on edges 0, 2 (∂u/∂φ = v, ∂v/∂φ = −u). Every residual
     depends on all five parameters but a or b, so the Jacobian is dense (P, 5).
+
+    Written per dot as ``r = c A + s B − k_e`` with ``(A, B) = σ(x, y)`` on edges 1, 3 and
+    ``σ(y, −x)`` on edges 0, 2, and ``k_e`` the same of the centre plus a or b: only the
+    φ column ``∂r/∂φ = −s A + c B − m_e`` varies within an edge, the other four are the
+    edge's constants ``K_e``. So the normal equations ``Σ h_i J_iᵀJ_i`` and ``Σ q_i J_i``
+    need only three weighted sums per edge (:meth:`normal_equations`), not the (P, 5)
+    Jacobian.
     """
 
     def __init__(self, xy: FloatArray, edge: npt.NDArray[np.int64]) -> None:
         self.x, self.y = xy[:, 0], xy[:, 1]
+        self.edge = edge
         self.on_u = (edge == 1) | (edge == 3)
         self.sign = np.where((edge == 1) | (edge == 2), 1.0, -1.0)
         self.J = np.empty((len(xy), 5))
         self.J[:, 3] = np.where(self.on_u, -1.0, 0.0)
         self.J[:, 4] = np.where(self.on_u, 0.0, -1.0)
+        self.A = self.sign * np.where(self.on_u, self.x, self.y)
+        self.B = self.sign * np.where(self.on_u, self.y, -self.x)
+        self._e_sign = np.array([-1.0, 1.0, 1.0, -1.0])  # σ of edges 0..3
+        self._e_u = np.array([False, True, False, True])  # edges 1, 3: r = σu − a
+
+    def _edge_terms(self, p: FloatArray) -> tuple[float, float, FloatArray, FloatArray]:
+        """c, s of φ and per edge k_e (residual offset) and m_e (φ-column offset)."""
+        c, s = float(np.cos(p[2])), float(np.sin(p[2]))
+        sg, on_u = self._e_sign, self._e_u
+        ac = sg * np.where(on_u, p[0], p[1])
+        bc = sg * np.where(on_u, p[1], -p[0])
+        half = np.where(on_u, p[3], p[4])
+        return c, s, c * ac + s * bc + half, -s * ac + c * bc
 
     def _uv(self, p: FloatArray) -> tuple[float, float, FloatArray, FloatArray]:
         c, s = np.cos(p[2]), np.sin(p[2])
@@ -72,9 +93,41 @@ class _RectModel:
         return c, s, c * dx + s * dy, -s * dx + c * dy
 
     def residuals(self, p: FloatArray) -> FloatArray:
-        """Equal to ``_rect_residuals(p, xy, edge)``, value for value."""
-        _c, _s, u, v = self._uv(p)
-        return np.where(self.on_u, self.sign * u - p[3], self.sign * v - p[4])
+        """Equal to ``_rect_residuals(p, xy, edge)`` (to rounding)."""
+        c, s, k, _m = self._edge_terms(p)
+        return c * self.A + s * self.B - k[self.edge]
+
+    def normal_equations(
+        self, p: FloatArray, q: FloatArray, h: FloatArray, h_floor: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """``(Jᵀq, Jᵀ diag(h) J, diag(Jᵀ diag(h_floor) J))`` at p, from per-edge sums."""
+        c, s, _k, m = self._edge_terms(p)
+        j2 = -s * self.A + c * self.B - m[self.edge]
+        e = self.edge
+
+        def sums(wt: FloatArray) -> FloatArray:
+            return np.bincount(e, weights=wt, minlength=4)
+
+        sg, on_u = self._e_sign, self._e_u
+        K = np.zeros((4, 5))  # per-edge constant columns (the φ column is j2)
+        K[:, 0] = np.where(on_u, -sg * c, sg * s)
+        K[:, 1] = np.where(on_u, -sg * s, -sg * c)
+        K[:, 3] = np.where(on_u, -1.0, 0.0)
+        K[:, 4] = np.where(on_u, 0.0, -1.0)
+        hj2 = h * j2
+        s0, s1, s2 = sums(h), sums(hj2), sums(hj2 * j2)
+        t0, t1 = sums(q), sums(q * j2)
+        g = K.T @ t0
+        g[2] += float(t1.sum())
+        H = (K * s0[:, None]).T @ K
+        cross = K.T @ s1  # Σ_e S1_e K_e
+        H[:, 2] += cross
+        H[2, :] += cross
+        H[2, 2] += float(s2.sum())
+        f0, f2 = sums(h_floor), sums(h_floor * j2 * j2)
+        D = (K * K).T @ f0
+        D[2] = float(f2.sum())
+        return g, H, D
 
     def jacobian(self, p: FloatArray) -> FloatArray:
         c, s, u, v = self._uv(p)
@@ -173,15 +226,12 @@ def _cauchy_lm(
     c = cost(r)
     lam = 1e-3
     for _ in range(max_iterations):
-        J = model.jacobian(p)
         z = r * r / s2
         w = 1.0 / (1.0 + z)
-        g = J.T @ (w * r)
         # Gauss–Newton with the loss's curvature ρ' + 2ρ''r² (negative beyond r = s):
         # nearly Newton's step, quadratic near the minimum; damped by the floored one
         h = (1.0 - z) * w * w
-        H = (J * h[:, None]).T @ J
-        D = np.diag((J * np.maximum(h, np.finfo(float).eps)[:, None]).T @ J)
+        g, H, D = model.normal_equations(p, w * r, h, np.maximum(h, np.finfo(float).eps))
         moved = False
         while lam < 1e12:
             A = H + lam * np.diag(D)
