@@ -290,7 +290,9 @@ def test_rectangle_jacobian_is_the_derivative_of_its_residuals(
     assert np.allclose(J, num, atol=1e-7)
     q, h = rng.normal(size=200), rng.normal(size=200)
     hf = np.abs(h)
-    g, H, D = model.normal_equations(pp, q, h, hf)
+    assert np.array_equal(model.residuals_by_edge(pp), model.residuals(pp)[model.order])
+    o = model.order
+    g, H, D = model.normal_equations(pp, q[o], h[o], hf[o])
     assert np.allclose(g, J.T @ q, rtol=1e-12, atol=1e-10)
     assert np.allclose(H, (J * h[:, None]).T @ J, rtol=1e-12, atol=1e-10)
     assert np.allclose(D, np.diag((J * hf[:, None]).T @ J), rtol=1e-12, atol=1e-10)

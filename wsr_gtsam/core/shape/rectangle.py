@@ -62,7 +62,7 @@ class _RectModel:
     φ column ``∂r/∂φ = −s A + c B − m_e`` varies within an edge, the other four are the
     edge's constants ``K_e``. So the normal equations ``Σ h_i J_iᵀJ_i`` and ``Σ q_i J_i``
     need only three weighted sums per edge (:meth:`normal_equations`), not the (P, 5)
-    Jacobian.
+    Jacobian; the dots are kept sorted by edge (``order``) so that those are slice sums.
     """
 
     def __init__(self, xy: FloatArray, edge: npt.NDArray[np.int64]) -> None:
@@ -77,6 +77,11 @@ class _RectModel:
         self.B = self.sign * np.where(self.on_u, self.y, -self.x)
         self._e_sign = np.array([-1.0, 1.0, 1.0, -1.0])  # σ of edges 0..3
         self._e_u = np.array([False, True, False, True])  # edges 1, 3: r = σu − a
+        self.order = np.argsort(edge, kind="stable")  # dots by edge
+        self.A_by_edge, self.B_by_edge = self.A[self.order], self.B[self.order]
+        self.counts = np.bincount(edge, minlength=4)[:4]
+        self._used = np.flatnonzero(self.counts)  # edges with dots
+        self._starts = np.concatenate([[0], np.cumsum(self.counts)[:-1]])[self._used]
 
     def _edge_terms(self, p: FloatArray) -> tuple[float, float, FloatArray, FloatArray]:
         """c, s of φ and per edge k_e (residual offset) and m_e (φ-column offset)."""
@@ -97,26 +102,30 @@ class _RectModel:
         c, s, k, _m = self._edge_terms(p)
         return c * self.A + s * self.B - k[self.edge]
 
+    def residuals_by_edge(self, p: FloatArray) -> FloatArray:
+        """``residuals(p)[order]``: the dots sorted by edge."""
+        c, s, k, _m = self._edge_terms(p)
+        return c * self.A_by_edge + s * self.B_by_edge - np.repeat(k, self.counts)
+
     def normal_equations(
         self, p: FloatArray, q: FloatArray, h: FloatArray, h_floor: FloatArray
     ) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """``(Jᵀq, Jᵀ diag(h) J, diag(Jᵀ diag(h_floor) J))`` at p, from per-edge sums."""
+        """``(Jᵀq, Jᵀ diag(h) J, diag(Jᵀ diag(h_floor) J))`` at p from per-edge sums; ``q``,
+        ``h`` and ``h_floor`` are per dot in the ``order`` of :meth:`residuals_by_edge`."""
         c, s, _k, m = self._edge_terms(p)
-        j2 = -s * self.A + c * self.B - m[self.edge]
-        e = self.edge
-
-        def sums(wt: FloatArray) -> FloatArray:
-            return np.bincount(e, weights=wt, minlength=4)
-
+        j2 = -s * self.A_by_edge + c * self.B_by_edge - np.repeat(m, self.counts)
+        hj2, fj2 = h * j2, h_floor * j2
+        per_edge = np.zeros((7, 4))
+        per_edge[:, self._used] = np.add.reduceat(
+            np.stack([h, hj2, hj2 * j2, q, q * j2, h_floor, fj2 * j2]), self._starts, axis=1
+        )
+        s0, s1, s2, t0, t1, f0, f2 = per_edge
         sg, on_u = self._e_sign, self._e_u
         K = np.zeros((4, 5))  # per-edge constant columns (the φ column is j2)
         K[:, 0] = np.where(on_u, -sg * c, sg * s)
         K[:, 1] = np.where(on_u, -sg * s, -sg * c)
         K[:, 3] = np.where(on_u, -1.0, 0.0)
         K[:, 4] = np.where(on_u, 0.0, -1.0)
-        hj2 = h * j2
-        s0, s1, s2 = sums(h), sums(hj2), sums(hj2 * j2)
-        t0, t1 = sums(q), sums(q * j2)
         g = K.T @ t0
         g[2] += float(t1.sum())
         H = (K * s0[:, None]).T @ K
@@ -124,7 +133,6 @@ class _RectModel:
         H[:, 2] += cross
         H[2, :] += cross
         H[2, 2] += float(s2.sum())
-        f0, f2 = sums(h_floor), sums(h_floor * j2 * j2)
         D = (K * K).T @ f0
         D[2] = float(f2.sum())
         return g, H, D
@@ -222,7 +230,7 @@ def _cauchy_lm(
     def cost(r: FloatArray) -> float:
         return float(0.5 * s2 * np.sum(np.log1p(r * r / s2)))
 
-    r = model.residuals(p)
+    r = model.residuals_by_edge(p)  # in the model's order until the end
     c = cost(r)
     lam = 1e-3
     for _ in range(max_iterations):
@@ -241,7 +249,7 @@ def _cauchy_lm(
             except np.linalg.LinAlgError:
                 lam = max(lam, 1e-6) * 10.0
                 continue
-            r_new = model.residuals(p + step)
+            r_new = model.residuals_by_edge(p + step)
             c_new = cost(r_new)
             if c_new <= c:
                 p, r, c = p + step, r_new, c_new
@@ -251,6 +259,7 @@ def _cauchy_lm(
             lam *= 10.0
         if not moved or float(np.max(np.abs(step))) < 1e-12:
             break
+    r = model.residuals(p)  # back in the dots' order
     z = r * r / s2
     scale_rows = np.sqrt(np.maximum((1.0 - z) / (1.0 + z) ** 2, np.finfo(float).eps))
     return p, model.jacobian(p) * scale_rows[:, None]
