@@ -70,7 +70,9 @@ def _prepare(
 def _voxel(xy: FloatArray, cell: float) -> FloatArray:
     """Mean of the dots in each grid cell (deterministic thinning for segmentation)."""
     keys = np.floor(xy / cell).astype(np.int64)
-    _, inv = np.unique(keys, axis=0, return_inverse=True)
+    keys -= keys.min(axis=0)
+    # one integer per cell, ordered as the (column, row) pairs are: np.unique's cells
+    _, inv = np.unique(keys[:, 0] * (int(keys[:, 1].max()) + 1) + keys[:, 1], return_inverse=True)
     inv = inv.ravel()
     cnt = np.bincount(inv)
     return np.stack([np.bincount(inv, xy[:, 0]) / cnt, np.bincount(inv, xy[:, 1]) / cnt], axis=1)
@@ -174,13 +176,15 @@ def _assign_to_edges(
     xy: FloatArray, corners: FloatArray
 ) -> tuple[npt.NDArray[np.int64], FloatArray]:
     """Nearest edge segment of every dot and the distance to it."""
-    m = len(corners)
-    dist = np.empty((len(xy), m))
-    for i in range(m):
-        a, b = corners[i], corners[(i + 1) % m]
-        ab = b - a
-        t = np.clip(((xy - a) @ ab) / max(float(ab @ ab), 1e-300), 0.0, 1.0)
-        dist[:, i] = np.linalg.norm(xy - (a + t[:, None] * ab), axis=1)
+    a = np.asarray(corners, dtype=np.float64)
+    ab = np.roll(a, -1, axis=0) - a  # (M, 2) edge i: corner i → i+1
+    x, y = xy[:, :1], xy[:, 1:]  # (P, 1): all edges at once, (P, M)
+    t = (x - a[:, 0]) * ab[:, 0] + (y - a[:, 1]) * ab[:, 1]
+    t /= np.maximum(ab[:, 0] ** 2 + ab[:, 1] ** 2, 1e-300)
+    np.clip(t, 0.0, 1.0, out=t)
+    ex = x - (a[:, 0] + t * ab[:, 0])
+    ey = y - (a[:, 1] + t * ab[:, 1])
+    dist = np.sqrt(ex * ex + ey * ey)
     best = dist.min(axis=1)
     # A dot beyond a corner is equally far from both of its edges; rounding (a + 1·ab
     # against b) must not decide, so near-equal distances go to the lower edge index.

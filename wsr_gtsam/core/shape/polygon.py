@@ -62,16 +62,18 @@ class _Edge:
 
 def _segment_edges(xy: FloatArray, config: ShapeConfig) -> list[_Edge]:
     pts, alpha, lin = _thinned_directions(xy, config.loss_scale_m / 2, config.segment_radius_m)
-    tree = cKDTree(pts)
-    pairs = tree.query_pairs(config.segment_radius_m * 0.7, output_type="ndarray")
+    # Only pairs of two linear points can join; the others need not be searched.
+    linear = np.flatnonzero(lin > _MIN_LINEARITY)
+    pairs = cKDTree(pts[linear]).query_pairs(config.segment_radius_m * 0.7, output_type="ndarray")
     if len(pairs) == 0:
-        raise EstimationError("no outline: the frame dots are too sparse to form edges")
-    i, j = pairs[:, 0], pairs[:, 1]
+        if len(cKDTree(pts).query_pairs(config.segment_radius_m * 0.7)) == 0:
+            raise EstimationError("no outline: the frame dots are too sparse to form edges")
+        pairs = np.zeros((0, 2), dtype=np.int64)
+    i, j = linear[pairs[:, 0]], linear[pairs[:, 1]]
     dang = np.abs(np.angle(np.exp(2j * (alpha[i] - alpha[j])))) / 2
     nrm = np.stack([-np.sin(alpha[i]), np.cos(alpha[i])], axis=1)
     perp = np.abs(np.sum(nrm * (pts[j] - pts[i]), axis=1))
-    ok = (lin[i] > _MIN_LINEARITY) & (lin[j] > _MIN_LINEARITY) & (dang < np.radians(10))
-    ok &= perp < config.loss_scale_m
+    ok = (dang < np.radians(10)) & (perp < config.loss_scale_m)
     n = len(pts)
     graph = coo_matrix((np.ones(int(ok.sum())), (i[ok], j[ok])), shape=(n, n))
     n_comp, labels = connected_components(graph, directed=False)
