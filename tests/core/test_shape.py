@@ -296,3 +296,27 @@ def test_rectangle_jacobian_is_the_derivative_of_its_residuals(
     assert np.allclose(g, J.T @ q, rtol=1e-12, atol=1e-10)
     assert np.allclose(H, (J * h[:, None]).T @ J, rtol=1e-12, atol=1e-10)
     assert np.allclose(D, np.diag((J * hf[:, None]).T @ J), rtol=1e-12, atol=1e-10)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**16))
+def test_a_dot_beyond_a_corner_goes_to_the_lower_edge_whatever_the_rounding(seed: int) -> None:
+    """Dots on a corner's outward diagonal are equally far from both edges that meet
+    there: they go to the lower edge index however the corners round (here moved by
+    1e-15 m), and every other dot to its strictly nearest edge."""
+    from wsr_gtsam.core.shape.common import _assign_to_edges
+
+    rng = np.random.default_rng(seed)
+    corners = np.array([[0.0, 0.0], [0.9, 0.0], [0.9, 1.8], [0.0, 1.8]])
+    corners = corners @ np.array([[np.cos(0.3), -np.sin(0.3)], [np.sin(0.3), np.cos(0.3)]]).T
+    out = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]) / np.sqrt(2)
+    out = out @ np.array([[np.cos(0.3), -np.sin(0.3)], [np.sin(0.3), np.cos(0.3)]]).T
+    d = rng.uniform(0.001, 0.05, 4)
+    beyond = corners + d[:, None] * out  # corner i lies between edges i − 1 and i
+    moved = corners + rng.uniform(-1e-15, 1e-15, corners.shape)
+    edge, dist = _assign_to_edges(beyond, moved)
+    assert edge.tolist() == [0, 0, 1, 2]  # corner 0: edges 3 and 0 → 0
+    assert np.allclose(dist, d, atol=1e-12)
+    inside = np.array([[0.45, 0.01], [0.89, 0.9], [0.45, 1.79], [0.01, 0.9]])
+    inside = inside @ np.array([[np.cos(0.3), -np.sin(0.3)], [np.sin(0.3), np.cos(0.3)]]).T
+    assert _assign_to_edges(inside, moved)[0].tolist() == [0, 1, 2, 3]
