@@ -63,10 +63,12 @@ class _Edge:
 def _segment_edges(xy: FloatArray, config: ShapeConfig) -> list[_Edge]:
     pts, alpha, lin = _thinned_directions(xy, config.loss_scale_m / 2, config.segment_radius_m)
     # Only pairs of two linear points can join; the others need not be searched.
+    reach = config.segment_radius_m * 0.7
     linear = np.flatnonzero(lin > _MIN_LINEARITY)
-    pairs = cKDTree(pts[linear]).query_pairs(config.segment_radius_m * 0.7, output_type="ndarray")
+    pairs = cKDTree(pts[linear]).query_pairs(reach, output_type="ndarray")
     if len(pairs) == 0:
-        if len(cKDTree(pts).query_pairs(config.segment_radius_m * 0.7)) == 0:
+        # no pair at all within reach (every point's nearest other point beyond it)?
+        if len(pts) < 2 or float(cKDTree(pts).query(pts, k=2)[0][:, 1].min()) > reach:
             raise EstimationError("no outline: the frame dots are too sparse to form edges")
         pairs = np.zeros((0, 2), dtype=np.int64)
     i, j = linear[pairs[:, 0]], linear[pairs[:, 1]]
