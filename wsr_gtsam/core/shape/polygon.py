@@ -62,16 +62,20 @@ class _Edge:
 
 def _segment_edges(xy: FloatArray, config: ShapeConfig) -> list[_Edge]:
     pts, alpha, lin = _thinned_directions(xy, config.loss_scale_m / 2, config.segment_radius_m)
-    tree = cKDTree(pts)
-    pairs = tree.query_pairs(config.segment_radius_m * 0.7, output_type="ndarray")
+    # Only pairs of two linear points can join; the others need not be searched.
+    reach = config.segment_radius_m * 0.7
+    linear = np.flatnonzero(lin > _MIN_LINEARITY)
+    pairs = cKDTree(pts[linear]).query_pairs(reach, output_type="ndarray")
     if len(pairs) == 0:
-        raise EstimationError("no outline: the frame dots are too sparse to form edges")
-    i, j = pairs[:, 0], pairs[:, 1]
+        # no pair at all within reach (every point's nearest other point beyond it)?
+        if len(pts) < 2 or float(cKDTree(pts).query(pts, k=2)[0][:, 1].min()) > reach:
+            raise EstimationError("no outline: the frame dots are too sparse to form edges")
+        pairs = np.zeros((0, 2), dtype=np.int64)
+    i, j = linear[pairs[:, 0]], linear[pairs[:, 1]]
     dang = np.abs(np.angle(np.exp(2j * (alpha[i] - alpha[j])))) / 2
     nrm = np.stack([-np.sin(alpha[i]), np.cos(alpha[i])], axis=1)
     perp = np.abs(np.sum(nrm * (pts[j] - pts[i]), axis=1))
-    ok = (lin[i] > _MIN_LINEARITY) & (lin[j] > _MIN_LINEARITY) & (dang < np.radians(10))
-    ok &= perp < config.loss_scale_m
+    ok = (dang < np.radians(10)) & (perp < config.loss_scale_m)
     n = len(pts)
     graph = coo_matrix((np.ones(int(ok.sum())), (i[ok], j[ok])), shape=(n, n))
     n_comp, labels = connected_components(graph, directed=False)
@@ -374,23 +378,33 @@ def _extract_lines(xy: FloatArray, config: ShapeConfig) -> list[_Edge]:
     alive = np.ones(len(pts), dtype=bool)
     edges: list[_Edge] = []
     min_support = max(int(config.min_edge_m / cell * 0.5), 5)
+    # Which thinned dots lie in each candidate's band, once: a round removes dots and
+    # candidates, so its band counts are these rows and columns, summed again.
+    t_full = np.stack([np.cos(alpha[cand]), np.sin(alpha[cand])], axis=1)
+    # Distance across each candidate's line: (p − c) × t = Δx·t_y − Δy·t_x.
+    in_band = np.empty((len(cand), len(pts)), dtype=bool)
+    for lo in range(0, len(cand), 32):  # blocks of candidates that stay in cache
+        c_blk, t_blk = cand[lo : lo + 32], t_full[lo : lo + 32]
+        dx = pts[:, 0][None, :] - pts[c_blk, 0][:, None]
+        dx *= t_blk[:, 1:2]
+        dy = pts[:, 1][None, :] - pts[c_blk, 1][:, None]
+        dy *= t_blk[:, 0:1]
+        dx -= dy
+        np.less_equal(np.abs(dx, out=dx), band, out=in_band[lo : lo + 32])
+    row = np.arange(len(cand))  # each remaining candidate's row of in_band
+    n_in_band = in_band.sum(axis=1)  # over the alive dots
     for _ in range(24):
         idx = np.flatnonzero(alive)
         if len(idx) < min_support or len(cand) == 0:
             break
         best: tuple[int, int, IntArray] | None = None
         # Band counts of all candidates at once; run lengths only for the top few.
-        t_all = np.stack([np.cos(alpha[cand]), np.sin(alpha[cand])], axis=1)
-        # Distance across each candidate's line: (p − c) × t = Δx·t_y − Δy·t_x.
-        dx = pts[idx, 0][None, :] - pts[cand, 0][:, None]
-        dy = pts[idx, 1][None, :] - pts[cand, 1][:, None]
-        on_all = np.abs(dx * t_all[:, 1:2] - dy * t_all[:, 0:1]) <= band
-        counts = on_all.sum(axis=1)
+        counts = n_in_band[row]
         for ci in np.argsort(-counts, kind="stable")[:8]:
             if counts[ci] < min_support:
                 break
-            c, t, on = cand[ci], t_all[ci], on_all[ci]
-            sel = idx[on]
+            c, t = cand[ci], t_full[row[ci]]
+            sel = idx[in_band[row[ci], idx]]
             s_on = (pts[sel] - pts[c]) @ t
             srt = np.sort(s_on)
             cuts = np.flatnonzero(np.diff(srt) > config.min_edge_m)
@@ -406,7 +420,9 @@ def _extract_lines(xy: FloatArray, config: ShapeConfig) -> list[_Edge]:
         run = best[2]
         phi, rho, s0, s1 = _line_fit(pts[run])
         alive[run] = False
-        cand = cand[alive[cand]]
+        n_in_band -= in_band[:, run].sum(axis=1)
+        keep = alive[cand]
+        cand, row = cand[keep], row[keep]
         if s1 - s0 >= config.min_edge_m:
             edges.append(_make_edge(phi, rho, s0, s1, len(run)))
     return edges
