@@ -35,6 +35,7 @@ from wsr_gtsam.core.metrics import counter_clockwise
 from wsr_gtsam.core.shape import WindowShape, fit_rectangle_around_path, fit_window
 from wsr_gtsam.core.window.assemble import (
     AssociationStats,
+    add_keyframe_factors,
     associate,
     build_graph,
     dot_sigmas,
@@ -57,6 +58,7 @@ from wsr_gtsam.core.window.far_face_sigma import (
     FarFaceTerms,
     far_face_tau,
     far_face_terms,
+    far_face_terms_solved,
     far_members,
     profile_bias_rms,
 )
@@ -209,7 +211,7 @@ def solve_window_graph(
         extend_bias_segments(values, run.gyro, n)
         extend_keyframes(values, poses_all, run.edges, run.gyro, n_done if n_done > 0 else n, n)
         final = si == len(stages) - 1
-        values, graph, edge_of, weights, its = _solve_stage(
+        values, graph, edge_of, weights, sigma, its = _solve_stage(
             run, values, poses_all, n, params if final else coarse, stats, si, final
         )
         iterations += its
@@ -217,7 +219,9 @@ def solve_window_graph(
         n_done = n
     t_solve = time.perf_counter() - t_start
     _check_drift(initial_edges, _edge_lengths(run.model.corners(values)), wc.initial_gate_m)
-    result = _result(run, values, graph, edge_of, weights, stats, iterations, t_start, t_solve)
+    result = _result(
+        run, values, graph, edge_of, weights, sigma, stats, iterations, t_start, t_solve
+    )
     if lag is not None:
         c = lag.counts
         result.stats.update(
@@ -298,8 +302,9 @@ def _solve_stage(
     stats: AssociationStats,
     stage: int,
     final: bool,
-) -> tuple[gtsam.Values, gtsam.NonlinearFactorGraph, IntArray, FloatArray, int]:
-    """The association rounds and LM solves of keyframes < n (one round unless ``final``)."""
+) -> tuple[gtsam.Values, gtsam.NonlinearFactorGraph, IntArray, FloatArray, FloatArray, int]:
+    """The association rounds and LM solves of keyframes < n (one round unless ``final``):
+    the values, the last round's graph, association, weights and dot σ (m), LM iterations."""
     wc = run.config.window
     dots = run.problem.dots
     base, odo_terms = run.stage_factors(n)
@@ -308,7 +313,7 @@ def _solve_stage(
     prev_edge: IntArray | None = None
     iterations = 0
     graph = gtsam.NonlinearFactorGraph()
-    edge_of, weights = np.zeros(0, dtype=np.int64), np.zeros(0)
+    edge_of, weights, sigma = np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0)
     for rnd in range(n_rounds):
         frac = rnd / max(n_rounds - 1, 1)
         g_lo = min(wc.gate_m, wc.initial_gate_m)
@@ -329,7 +334,7 @@ def _solve_stage(
             "window graph stage %d round %d: %d dots, %d changed",
             stage, rnd, int((edge_of >= 0).sum()), changed,
         )  # fmt: skip
-    return values, graph, edge_of, weights, iterations
+    return values, graph, edge_of, weights, sigma, iterations
 
 
 def _associate_stage(
@@ -362,12 +367,15 @@ def _result(
     graph: gtsam.NonlinearFactorGraph,
     edge_of: IntArray,
     weights: FloatArray,
+    sigma_graph: FloatArray,
     stats: AssociationStats,
     iterations: int,
     t_start: float,
     t_solve: float,
 ) -> WindowGraphResult:
-    """The solved graph's poses, window, calibration and their marginals."""
+    """The solved graph's poses, window, calibration and their marginals.
+
+    ``sigma_graph``: the dot σ (m) ``graph`` was built with."""
     wc = run.config.window
     model, dots, gyro = run.model, run.problem.dots, run.gyro
     N = len(run.problem.key_stamps_ns)
@@ -381,7 +389,8 @@ def _result(
     stats.n_far_side = int(np.sum(ok & (dots.range_m > wc.far_side_m)))
     stats.per_edge = [int(np.sum(edge_of == j)) for j in range(model.n_edges)]
 
-    marginals = gtsam.Marginals(graph, values)
+    linear = graph.linearize(values)  # the marginals' and the far-face response's
+    marginals = gtsam.Marginals(linear, values)
     covs = pose_covariances(marginals, N)
     # Range and mount biases do not average out over dots: a floor in quadrature
     # on every side and corner coordinate keeps the reported σ honest.
@@ -402,7 +411,7 @@ def _result(
         alpha, d = model.lines(values)
         extra_cov, extra_side_var = propagate_edge_offsets(model.corners(values), alpha, d, edge_u)
         corners_cov = corners_cov + extra_cov
-    far_terms = _far_face_terms(run, values, edge_of, weights, r_final)
+    far_terms = _far_face_terms(run, values, edge_of, weights, r_final, (linear, sigma_graph))
     corners_cov = corners_cov + far_terms.corner_cov
     extra_side_var = extra_side_var + far_terms.side_var
     if gyro is not None:
@@ -629,9 +638,14 @@ def _far_face_terms(
     edge_of: IntArray,
     weights: FloatArray,
     residual: FloatArray,
+    solved: tuple[gtsam.GaussianFactorGraph, FloatArray] | None = None,
 ) -> FarFaceTerms:
     """What a bias common to each edge's far dots adds to the window's covariance
-    (``far_face_sigma``, docs/design.md "The window graph")."""
+    (``far_face_sigma``, docs/design.md "The window graph").
+
+    ``solved``: the final graph linearised at ``values`` and the dot σ (m) it was
+    built with: the response from its factorisation (``far_face_terms_solved``);
+    without it, from the joint marginals of a rebuilt graph (``far_face_terms``)."""
     wc, dots, model = run.config.window, run.problem.dots, run.model
     n_edges, N = model.n_edges, len(run.problem.key_stamps_ns)
     cls = far_face_classes(dots, run.config, edge_of)
@@ -654,7 +668,22 @@ def _far_face_terms(
         )  # fmt: skip
         return g
 
-    terms = far_face_terms(model, values, build, member, used, tau)
+    if solved is None:
+        terms = far_face_terms(model, values, build, member, used, tau)
+    else:
+        linear, sigma_graph = solved
+        info = weights / sigma_graph**2
+        on_member = np.where(member >= 0, edge_of, -1)
+
+        def build_members(far: IntArray) -> gtsam.NonlinearFactorGraph:
+            g = gtsam.NonlinearFactorGraph()
+            add_keyframe_factors(
+                g, model, dots, on_member, info, [], N, wc.calibrate_mount,
+                wc.calibrate_mount_rotation, block=wc.factor_block_keyframes, far=far,
+            )  # fmt: skip
+            return g
+
+        terms = far_face_terms_solved(model, values, linear, build_members, member, used, tau)
     log.debug("far-face bias τ (mm) %s, side response %s", 1e3 * terms.tau_m, terms.response)
     return terms
 

@@ -40,6 +40,7 @@ from wsr_gtsam.core.window.model import (
     RectangleModel,
     WindowModel,
     far_key,
+    key_dim,
 )
 from wsr_gtsam.types import BoolArray, FloatArray, IntArray
 
@@ -186,42 +187,133 @@ def far_face_terms(
     used: BoolArray,
     tau_m: FloatArray,
 ) -> FarFaceTerms:
-    """Sides', corners' and heading's added covariance from far-face shifts β_j of RMS ``tau_m``.
+    """Sides', corners' and heading's added covariance from far-face shifts β_j of RMS ``tau_m``,
+    by the joint marginals of a rebuilt graph (the reference for ``far_face_terms_solved``).
 
     ``build(far)`` gives the solve's graph with the far classes ``far`` (the
     F_jc ones, and each member dot on its edge's β_j key, ``effect_class``).
     β_j gets a zero-mean prior of τ_j; the regression T of the window variables
     on β (from the joint marginals at ``values``) does not depend on it.
     """
-    m = model.n_edges
-    corners0 = model.corners(values)
-    n = len(corners0)
-    zeros = FarFaceTerms(
+    effects = _effects(member, tau_m)
+    if not effects:
+        return _zeros(model, values)
+    cls = effect_class(member, used)
+    graph = build(cls)
+    bkeys = _beta_keys(member, cls, effects)
+    vals = _with_betas(values, bkeys)
+    for j, q in zip(effects, bkeys, strict=True):
+        noise = gtsam.noiseModel.Isotropic.Sigma(1, float(tau_m[j]))
+        graph.add(gtsam.PriorFactorVector(q, np.zeros(1), noise))
+    wkeys = _window_keys(model)
+    marg = gtsam.Marginals(graph, vals)
+    P = marg.jointMarginalCovariance(gtsam.KeyVector(wkeys + bkeys)).fullMatrix()
+    nw = sum(key_dim(k) for k in wkeys)
+    T = P[:nw, nw:] @ np.linalg.inv(P[nw:, nw:])  # window per unit β
+    return _terms(model, values, wkeys, effects, T, tau_m)
+
+
+def far_face_terms_solved(
+    model: WindowModel,
+    values: gtsam.Values,
+    linear: gtsam.GaussianFactorGraph,
+    build_members: Callable[[IntArray], gtsam.NonlinearFactorGraph],
+    member: IntArray,
+    used: BoolArray,
+    tau_m: FloatArray,
+) -> FarFaceTerms:
+    """``far_face_terms`` from the solve's own linearisation, without a second graph.
+
+    In the graph extended by β the information is [[H_xx, H_xβ], [H_βx, H_ββ]],
+    and the regression of the variables x on β is T = Σ_xβ Σ_ββ⁻¹ = −H_xx⁻¹ H_xβ:
+    H_xx is the solve's Hessian (``linear``, the final graph linearised at
+    ``values``: the member dots' rows do not depend on β), and H_xβ = A_xᵀ a_β
+    sums the whitened Jacobians of the member dots alone (``build_members(far)``:
+    those dots' factors with each on its edge's β_j key, ``effect_class``).
+    One elimination of ``linear`` (R with H_xx = RᵀR) and two triangular solves
+    per β give T; the result is that of the joint marginals to rounding.
+    """
+    effects = _effects(member, tau_m)
+    if not effects:
+        return _zeros(model, values)
+    cls = effect_class(member, used)
+    bkeys = _beta_keys(member, cls, effects)
+    vals = _with_betas(values, bkeys)
+    cross = build_members(cls).linearize(vals)
+    col = {q: i for i, q in enumerate(bkeys)}
+    h: dict[int, FloatArray] = {}  # x key → (dim, len(effects)) block of H_xβ
+    for i in range(cross.size()):
+        f = cross.at(i)
+        if f is None:
+            continue
+        keys = [int(q) for q in f.keys()]  # noqa: SIM118 (gtsam method)
+        betas = [(at, col[q]) for at, q in enumerate(keys) if q in col]
+        if not betas:
+            continue
+        A = np.asarray(f.getA(), dtype=float)
+        starts = np.cumsum([0] + [key_dim(q) for q in keys])
+        a_beta = np.zeros((A.shape[0], len(bkeys)))
+        for at, c in betas:
+            a_beta[:, c] = A[:, starts[at]]
+        for at, q in enumerate(keys):
+            if q in col:
+                continue
+            block = A[:, starts[at] : starts[at + 1]].T @ a_beta
+            h[q] = h[q] + block if q in h else block
+    bn = linear.eliminateSequential()
+    all_keys = [int(q) for q in linear.keyVector()]
+    wkeys = _window_keys(model)
+    T = np.zeros((sum(key_dim(k) for k in wkeys), len(bkeys)))
+    for c in range(len(bkeys)):
+        rhs = gtsam.VectorValues()
+        for q in all_keys:
+            rhs.insert(q, h[q][:, c] if q in h else np.zeros(key_dim(q)))
+        z = bn.backSubstitute(bn.backSubstituteTranspose(rhs))  # H_xx⁻¹ H_xβ e_c
+        T[:, c] = -np.concatenate([z.at(k) for k in wkeys])
+    return _terms(model, values, wkeys, effects, T, tau_m)
+
+
+def _effects(member: IntArray, tau_m: FloatArray) -> list[int]:
+    """Edges that get a shift β_j: a positive τ_j and member dots."""
+    return [j for j in range(len(tau_m)) if tau_m[j] > 0.0 and np.any(member == j)]
+
+
+def _zeros(model: WindowModel, values: gtsam.Values) -> FarFaceTerms:
+    m, n = model.n_edges, len(model.corners(values))
+    return FarFaceTerms(
         np.zeros(m), np.zeros((m, m)), np.zeros((m, n, 2)), np.zeros(m),
         np.zeros((n, 2, 2)), np.zeros(m), 0.0,
     )  # fmt: skip
-    effects = [j for j in range(m) if tau_m[j] > 0.0 and np.any(member == j)]
-    if not effects:
-        return zeros
-    cls = effect_class(member, used)
-    graph = build(cls)
+
+
+def _beta_keys(member: IntArray, cls: IntArray, effects: list[int]) -> list[int]:
+    return [far_key(j, int(cls[np.flatnonzero(member == j)[0]])) for j in effects]
+
+
+def _with_betas(values: gtsam.Values, bkeys: list[int]) -> gtsam.Values:
+    """``values`` with every β key at zero."""
     vals = gtsam.Values(values)
-    bkeys = []
-    for j in effects:
-        q = far_key(j, int(cls[np.flatnonzero(member == j)[0]]))
-        bkeys.append(q)
+    for q in bkeys:
         if not vals.exists(q):
             vals.insert(q, np.zeros(1))
         else:
             vals.update(q, np.zeros(1))
-        noise = gtsam.noiseModel.Isotropic.Sigma(1, float(tau_m[j]))
-        graph.add(gtsam.PriorFactorVector(q, np.zeros(1), noise))
-    wkeys = _window_keys(model)
-    dims = [3 if k == KEY_W else len(values.atVector(k)) for k in wkeys]
-    marg = gtsam.Marginals(graph, vals)
-    P = marg.jointMarginalCovariance(gtsam.KeyVector(wkeys + bkeys)).fullMatrix()
-    nw = sum(dims)
-    T = P[:nw, nw:] @ np.linalg.inv(P[nw:, nw:])  # window per unit β
+    return vals
+
+
+def _terms(
+    model: WindowModel,
+    values: gtsam.Values,
+    wkeys: list[int],
+    effects: list[int],
+    T: FloatArray,
+    tau_m: FloatArray,
+) -> FarFaceTerms:
+    """Corners', sides' and heading's response to β from the window's T, and their variances."""
+    m = model.n_edges
+    corners0 = model.corners(values)
+    n = len(corners0)
+    dims = [key_dim(k) for k in wkeys]
     side0 = np.linalg.norm(np.roll(corners0, -1, axis=0) - corners0, axis=1)
     j_long = int(np.argmax(side0))  # the reported heading's edge (batch: longest_edge_heading)
     h0 = _heading(model, values, j_long)
