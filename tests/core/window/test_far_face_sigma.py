@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import dataclasses
 
+from typing import Any
+
+import gtsam
 import numpy as np
 import pytest
 
@@ -11,8 +14,17 @@ from tests.core.window.window_synth import Synth, problem_of, synth
 from wsr_gtsam.config import default_config
 from wsr_gtsam.core.metrics import corner_errors
 from wsr_gtsam.core.window import batch as wb
+from wsr_gtsam.core.window import assemble as wa
 from wsr_gtsam.core.window import problem as wp
-from wsr_gtsam.core.window.far_face_sigma import far_face_tau, far_members, profile_bias_rms
+from wsr_gtsam.core.window.far_face_sigma import (
+    FarFaceTerms,
+    effect_class,
+    far_face_tau,
+    far_members,
+    profile_bias_rms,
+)
+from wsr_gtsam.core.window.levenberg import levenberg_marquardt
+from wsr_gtsam.core.window.model import FAR_CLASSES, far_key
 
 
 def test_tau_is_the_spread_between_standoff_classes_beyond_their_noise() -> None:
@@ -87,3 +99,86 @@ def test_a_far_bias_the_path_absorbs_is_covered_by_the_reported_sigma() -> None:
     assert np.max(z_off) > 3.0  # ... and the marginals alone do not show it
     assert np.max(z_on) < 2.0
     assert np.all(r_on.shape.sides_std_m > r_off.shape.sides_std_m)
+
+
+def _captured(monkeypatch: pytest.MonkeyPatch) -> tuple[dict[str, Any], FarFaceTerms]:
+    """One biased lap solved; the far-face step's inputs and its (solved) terms."""
+    problem, _ = _biased(0.006)
+    cap: dict[str, Any] = {}
+    real = wb._far_face_terms
+
+    def spy(*args: Any) -> FarFaceTerms:
+        cap["args"] = args
+        cap["terms"] = real(*args)
+        return cap["terms"]
+
+    monkeypatch.setattr(wb, "_far_face_terms", spy)
+    wb.solve_window_graph(problem, default_config())
+    return cap, cap["terms"]
+
+
+def test_the_response_from_the_final_factorisation_is_that_of_the_joint_marginals(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """T = −H_xx⁻¹ H_xβ from the solve's linearisation against T = Σ_xβ Σ_ββ⁻¹ of the graph
+    rebuilt with the β keys (at the same dot σ): equal to rounding, and so are the terms."""
+    cap, solved = _captured(monkeypatch)
+    run, values, edge_of, weights, residual, (_, sigma_graph) = cap["args"]
+    assert np.count_nonzero(solved.tau_m) >= 2  # the test has shifts to compare
+    monkeypatch.setattr(wb, "dot_sigmas", lambda *a, **k: sigma_graph)
+    ref = wb._far_face_terms(run, values, edge_of, weights, residual, None)
+    for a, b in (
+        (solved.response, ref.response),
+        (solved.corner_response, ref.corner_response),
+        (solved.heading_response, ref.heading_response),
+    ):
+        assert np.abs(a).max() > 0.0
+        np.testing.assert_allclose(a, b, rtol=0.0, atol=1e-6 * np.abs(b).max())
+    tau2 = solved.tau_m**2  # the variances at one τ (τ itself depends on the σ)
+    side_var = np.einsum("j,ij->i", tau2, ref.response**2)
+    np.testing.assert_allclose(solved.side_var, side_var, rtol=1e-6)
+    cc = np.einsum("j,jka,jkb->kab", tau2, ref.corner_response, ref.corner_response)
+    np.testing.assert_allclose(solved.corner_cov, cc, rtol=1e-6, atol=1e-12)
+
+
+def test_the_response_is_the_solve_moved_by_a_small_far_face_shift(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Finite difference: the graph with edge j's member dots on β_j, re-solved with β_j held
+    at ±0.1 mm, moves the corners by the reported corner response × β_j."""
+    cap, solved = _captured(monkeypatch)
+    run, values, edge_of, weights, _, (_, sigma_graph) = cap["args"]
+    dots, config, model = run.problem.dots, run.config, run.model
+    N = len(run.problem.key_stamps_ns)
+    cls = wa.far_face_classes(dots, config, edge_of)
+    member = far_members(dots.range_m, edge_of, weights, cls, config.window.far_side_m)
+    used = np.zeros((model.n_edges, FAR_CLASSES), dtype=bool)
+    on = (cls >= 0) & (edge_of >= 0)
+    used[edge_of[on], cls[on]] = True
+    eff = effect_class(member, used)
+    base, odo = run.stage_factors(N)
+    params = wa.lm_params(100, 1e-12)
+    j = int(np.argmax(solved.tau_m))
+    q = far_key(j, int(eff[np.flatnonzero(member == j)[0]]))
+
+    def corners_at(beta: float) -> np.ndarray:
+        g = wa.build_graph(
+            base, run.window_prior, config, model, dots, edge_of, weights, sigma_graph, odo, N,
+            far=np.where(member == j, eff, cls),  # edge j's members on β_j alone
+        )  # fmt: skip
+        g.add(
+            gtsam.PriorFactorVector(q, np.array([beta]), gtsam.noiseModel.Isotropic.Sigma(1, 1e-8))
+        )
+        v = gtsam.Values(values)
+        if v.exists(q):  # a far class key the final graph does not use
+            v.update(q, np.array([beta]))
+        else:
+            v.insert(q, np.array([beta]))
+        out, _ = levenberg_marquardt(g, v, params)
+        return np.asarray(model.corners(out))
+
+    step = 1e-4
+    fd = (corners_at(step) - corners_at(-step)) / (2 * step)
+    want = solved.corner_response[j]
+    assert np.abs(want).max() > 0.1  # a shift the solve cannot ignore
+    np.testing.assert_allclose(fd, want, rtol=0.0, atol=3e-3 * np.abs(want).max())
