@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-
 from typing import Any
 
 import gtsam
@@ -13,8 +12,8 @@ import pytest
 from tests.core.window.window_synth import Synth, problem_of, synth
 from wsr_gtsam.config import default_config
 from wsr_gtsam.core.metrics import corner_errors
-from wsr_gtsam.core.window import batch as wb
 from wsr_gtsam.core.window import assemble as wa
+from wsr_gtsam.core.window import batch as wb
 from wsr_gtsam.core.window import problem as wp
 from wsr_gtsam.core.window.far_face_sigma import (
     FarFaceTerms,

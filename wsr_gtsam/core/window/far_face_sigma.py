@@ -9,7 +9,9 @@ with the wrong window, and neither the marginals nor a residual test can see
 it. Its effect on the estimate can still be computed exactly: give the far dots
 of each edge j one shift β_j along the edge's normal (``n·p = d_j + β_j``), and
 the joint marginals of the graph so extended give the estimate's linear response
-to it, ``T = Σ_xβ Σ_ββ⁻¹`` (the regression of the window on β). Where the data
+to it, ``T = Σ_xβ Σ_ββ⁻¹`` (the regression of the window on β), which is
+``−H_xx⁻¹ H_xβ``: the solve's own factorisation gives it (``far_face_terms_solved``;
+``far_face_terms`` is the rebuilt graph's reference). Where the data
 pin β (near dots and odometry that fix the width on their own) T is small; where
 the far faces are the only route it is about one. The reported window is the
 solve's; its covariance gains ``T diag(τ²) Tᵀ`` for a far-face bias of RMS τ_j.
@@ -29,6 +31,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import cast
 
 import gtsam
 import numpy as np
@@ -250,7 +253,8 @@ def far_face_terms_solved(
         betas = [(at, col[q]) for at, q in enumerate(keys) if q in col]
         if not betas:
             continue
-        A = np.asarray(f.getA(), dtype=float)
+        # linearised noise-model factors: Jacobian factors, whitened
+        A: FloatArray = np.asarray(cast(gtsam.JacobianFactor, f).getA(), dtype=np.float64)
         starts = np.cumsum([0] + [key_dim(q) for q in keys])
         a_beta = np.zeros((A.shape[0], len(bkeys)))
         for at, c in betas:
