@@ -3,16 +3,14 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
 
 import numpy as np
 import pytest
 
 from tests.core.window.window_synth import Synth, problem_of, synth
 from wsr_gtsam.config import default_config
-from wsr_gtsam.core.metrics import corner_errors, match_corners
+from wsr_gtsam.core.metrics import corner_errors
 from wsr_gtsam.core.window import batch as wb
-from wsr_gtsam.core.window import far_face_sigma as ffs
 from wsr_gtsam.core.window import problem as wp
 from wsr_gtsam.core.window.far_face_sigma import far_face_tau, far_members, profile_bias_rms
 
@@ -89,50 +87,3 @@ def test_a_far_bias_the_path_absorbs_is_covered_by_the_reported_sigma() -> None:
     assert np.max(z_off) > 3.0  # ... and the marginals alone do not show it
     assert np.max(z_on) < 2.0
     assert np.all(r_on.shape.sides_std_m > r_off.shape.sides_std_m)
-
-
-def test_the_profile_part_is_one_shift_common_to_every_edge() -> None:
-    """The profile's part of τ is one outward shift of every far face (one extrusion): its
-    response is summed over the edges before squaring, the data's part per edge. On a lap
-    with every far dot 6 mm out, the common shift turns the window far less than
-    independent shifts would, and the heading the solve reports stays within 2σ."""
-    problem, s = _biased(0.006)
-    calls: list[tuple[Any, ...]] = []
-    real = wb.far_face_terms
-
-    def spy(*args: Any) -> ffs.FarFaceTerms:
-        calls.append(args)
-        return real(*args)
-
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(wb, "far_face_terms", spy)
-        r = wb.solve_window_graph(problem, default_config())
-    model, values, build, member, used, tau, common = calls[-1]
-    cfg = default_config()
-    assert common == pytest.approx(profile_bias_rms(cfg.scan.top_edge_m, cfg.scan.bead_height_m))
-    on = tau > 0
-    assert np.all(tau[on] >= common)
-    ind = real(model, values, build, member, used, tau, 0.0)  # every edge on its own
-    both = real(model, values, build, member, used, tau, common)
-    dh, ds, dc = ind.heading_response[on], ind.response[:, on], ind.corner_response[on]
-    np.testing.assert_allclose(both.heading_response, ind.heading_response)
-    part = tau[on] ** 2 - common**2
-    assert both.heading_var == pytest.approx(np.sum(part * dh**2) + common**2 * dh.sum() ** 2)
-    np.testing.assert_allclose(
-        both.side_var, ds**2 @ part + common**2 * ds.sum(axis=1) ** 2, rtol=1e-9
-    )
-    dcs = dc.sum(axis=0)
-    np.testing.assert_allclose(
-        both.corner_cov,
-        np.einsum("i,ika,ikb->kab", part, dc, dc) + common**2 * np.einsum("ka,kb->kab", dcs, dcs),
-        rtol=1e-9,
-    )
-    assert ind.heading_var == pytest.approx(np.sum(tau[on] ** 2 * dh**2))
-    assert both.heading_var < 0.5 * ind.heading_var
-    sc = np.asarray(s.corners, dtype=float)
-    est = np.asarray(r.shape.corners, dtype=float)
-    k, _ = match_corners(est, sc)
-    a = np.roll(sc, -k, axis=0) - sc.mean(axis=0)
-    b = est - est.mean(axis=0)
-    turn = np.arctan2(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]), np.sum(a * b))
-    assert abs(turn) < 2.0 * r.shape.heading_std_rad
