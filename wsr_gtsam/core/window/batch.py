@@ -637,9 +637,10 @@ def _far_face_terms(
     cls = far_face_classes(dots, run.config, edge_of)
     member = far_members(dots.range_m, edge_of, weights, cls, wc.far_side_m)
     sigma = dot_sigmas(dots, run.config, edge_of, residual)
-    profile = profile_bias_rms(run.config.scan.top_edge_m, run.config.scan.bead_height_m)
     tau = far_face_tau(
-        dots.range_m, residual, member, weights / sigma**2, n_edges, wc.far_face_bias_scale, profile
+        dots.range_m, residual, member, weights / sigma**2, n_edges,
+        wc.far_face_bias_scale,
+        profile_bias_rms(run.config.scan.top_edge_m, run.config.scan.bead_height_m),
     )  # fmt: skip
     used = np.zeros((n_edges, FAR_CLASSES), dtype=bool)
     on = (cls >= 0) & (edge_of >= 0)
@@ -653,10 +654,7 @@ def _far_face_terms(
         )  # fmt: skip
         return g
 
-    # the profile's part is common to every edge (far_face_sigma: one extrusion)
-    terms = far_face_terms(
-        model, values, build, member, used, tau, wc.far_face_bias_scale * profile
-    )
+    terms = far_face_terms(model, values, build, member, used, tau)
     log.debug("far-face bias τ (mm) %s, side response %s", 1e3 * terms.tau_m, terms.response)
     return terms
 

@@ -23,15 +23,6 @@ face (``scan.bead_height_m``) to a bevel's outside it (``scan.top_edge_m``),
 and nothing in the data says where for the edge as a whole: the RMS of that
 uniform range (``profile_bias_rms``). τ_j is their quadrature sum, times the
 calibration ``window.far_face_bias_scale`` (1 by default, i.e. none).
-
-The two parts differ in how they vary between edges. The data's part is the
-edge's own. The profile's part is where the far dots fall on the frame's
-profile, and the frame is one extrusion seen at one standoff all around: the
-same outward shift on every edge, one β for all. Its effect is the sum of the
-edges' responses, ``τ_p² (Σ_j T_j)(Σ_j T_j)ᵀ``, not the sum of their squares:
-the same shift on every face mainly grows or shrinks the window, and the turns
-the edges' shifts would each give largely cancel, where independent shifts
-would add them.
 """
 
 from __future__ import annotations
@@ -194,14 +185,8 @@ def far_face_terms(
     member: IntArray,
     used: BoolArray,
     tau_m: FloatArray,
-    common_m: float = 0.0,
 ) -> FarFaceTerms:
     """Sides', corners' and heading's added covariance from far-face shifts β_j of RMS ``tau_m``.
-
-    ``common_m`` (m, ≤ each τ_j > 0) of each τ_j is one shift common to every
-    edge's far faces (the profile's part, module docstring): τ_j² = τ_ind,j² +
-    common², the independent parts add their responses' squares, the common
-    part the square of their sum.
 
     ``build(far)`` gives the solve's graph with the far classes ``far`` (the
     F_jc ones, and each member dot on its edge's β_j key, ``effect_class``).
@@ -251,9 +236,6 @@ def far_face_terms(
         ds[i] = (np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1) - side0) / step
         dh[i] = float(wrap_angle(_heading(model, v, j_long) - h0)) / step
     tau = np.array([tau_m[j] for j in effects])
-    common = min(max(float(common_m), 0.0), float(tau.min()))
-    ind2 = tau**2 - common**2  # independent part of each τ_j²
-    dc_sum, ds_sum, dh_sum = dc.sum(axis=0), ds.sum(axis=0), float(dh.sum())
     response = np.zeros((m, m))
     response[:, effects] = ds.T
     corner_response = np.zeros((m, n, 2))
@@ -265,8 +247,7 @@ def far_face_terms(
         response=response,
         corner_response=corner_response,
         heading_response=heading_response,
-        corner_cov=np.einsum("i,ika,ikb->kab", ind2, dc, dc)
-        + common**2 * np.einsum("ka,kb->kab", dc_sum, dc_sum),
-        side_var=np.einsum("i,ik->k", ind2, ds**2) + common**2 * ds_sum**2,
-        heading_var=float(np.sum(ind2 * dh**2) + common**2 * dh_sum**2),
+        corner_cov=np.einsum("i,ika,ikb->kab", tau**2, dc, dc),
+        side_var=np.einsum("i,ik->k", tau**2, ds**2),
+        heading_var=float(np.sum(tau**2 * dh**2)),
     )
