@@ -74,7 +74,9 @@ class FrameTracker:
         points = scan_points_base(scan, self.mount)
         for reason, count in points.invalid.items():
             self.invalid[reason] = self.invalid.get(reason, 0) + count
-        faces = frame_face_points(points, self.config, self.top.value, self.top.bead_offset_m)
+        faces = frame_face_points(
+            points, self.config, self.top.value, self.top.bead_offset_m, self.top.far_face_m
+        )
         self.top.update(faces)
         if len(faces):
             self.faces.append(faces)

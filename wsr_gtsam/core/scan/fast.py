@@ -19,12 +19,14 @@ from wsr_gtsam.core.scan.records import (
     ScanPoints,
 )
 from wsr_gtsam.core.scan.rules import (
+    _band_rows,
     _bead_samples,
     _behind_top,
     _below_band_face,
     _blind_bound,
     _dense_above_bead,
     _dot_sigma,
+    _far_class_heights,
     _invalid_counts,
     _is_dense,
     _learned_bead_offset,
@@ -183,6 +185,7 @@ def frame_face_points(
     config: ScanConfig,
     top_z_m: float = float("nan"),
     bead_offset_m: float = float("nan"),
+    far_face_m: dict[int, float] | None = None,
 ) -> FacePoints:
     """Band filter on base_link z, then per side the nearest cluster's vertical face.
 
@@ -192,12 +195,14 @@ def frame_face_points(
     (:class:`FrameTop`; NaN: none), what a near face is read past. Clutter far
     away in the same band (room walls) and the opposite frame on the other side
     are separate clusters in ``|y|``; a lone nearer point (fewer than
-    ``config.min_cluster_points``) is skipped as noise.
+    ``config.min_cluster_points``) is skipped as noise. A far point's band and
+    profile zone are read at the height its ray has at the far face
+    (``far_face_m``: side → ``|y|`` learned across scans, m, :class:`FrameTop`;
+    else this scan's other face points), not at its own noisy height.
     """
-    lo, hi = config.frame_band_m
     xyz = points.xyz
-    z = xyz[:, 2]
-    band = np.flatnonzero((z >= lo) & (z <= hi))
+    far = far_face_m if far_face_m is not None else {}
+    band = _band_rows(points, config, far)
     band_i: list[int] = band.tolist()
     band_y: list[float] = xyz[band, 1].tolist()
     band_z: list[float] = xyz[band, 2].tolist()
@@ -254,7 +259,12 @@ def frame_face_points(
             )
             picked[side] = [rows[f] for f in face]
             face_y[side] = y_face
-            bias[side] = [_profile_bias(c_z[f], top, config) for f in face]
+            z_class = [c_z[f] for f in face]
+            if y_face > config.near_face_max_m:  # a far face: by its rays' heights there
+                z_class = _far_class_heights(
+                    points, rows, c_lat, c_z, face, side, far.get(side, math.nan), config
+                )
+            bias[side] = [_profile_bias(v, top, config) for v in z_class]
             if not any(v >= top - margin for v in c_z):  # no ray of this side on the top
                 bias[side] = [
                     _lone_bias(
@@ -323,10 +333,14 @@ class FrameTop:
     the first). ``bead_offset_m`` is where the near face's bead-zone points lie
     against the face above them (m, < 0: inward; NaN: no bead seen), learned
     from the last ``scan.bead_learn_points`` samples (``rules._learned_bead_offset``),
-    refreshed every ``scan.bead_learn_min_points // 2`` new ones.
+    refreshed every ``scan.bead_learn_min_points // 2`` new ones. ``far_face_m``
+    is each side's far face (``|y|`` beyond ``scan.near_face_max_m``, m): the
+    median of the last ``n_far`` scans' (about two seconds of a lap, while the
+    robot keeps its standoff), what far points' rays are read at
+    (``rules._far_class_heights``).
     """
 
-    def __init__(self, config: ScanConfig | None = None, n: int = 50) -> None:
+    def __init__(self, config: ScanConfig | None = None, n: int = 50, n_far: int = 20) -> None:
         cfg = config if config is not None else ScanConfig()
         self._recent: deque[float] = deque(maxlen=n)
         self._value = float("nan")
@@ -334,12 +348,19 @@ class FrameTop:
         self._cfg = cfg
         self._bead_offset = float("nan")
         self._bead_new = 0  # samples since the learned offset was last refreshed
+        self._far: dict[int, deque[float]] = {LEFT: deque(maxlen=n_far), RIGHT: deque(maxlen=n_far)}
+        self._far_face: dict[int, float] = {}
 
     def update(self, face: FacePoints) -> None:
         """Take the top height ``face`` showed, if it showed one, and its bead samples."""
         if math.isfinite(face.top_z_m):
             self._recent.append(face.top_z_m)
             self._value = _median_seq(list(self._recent))
+        for side, recent in self._far.items():
+            y = face.face_y_m.get(side, math.nan)
+            if math.isfinite(y) and y > self._cfg.near_face_max_m and np.any(face.side == side):
+                recent.append(y)
+                self._far_face[side] = _median_seq(list(recent))
         if face.bead_samples_m:
             self._bead.extend(face.bead_samples_m)
             self._bead_new += len(face.bead_samples_m)
@@ -359,6 +380,10 @@ class FrameTop:
     @property
     def bead_offset_m(self) -> float:
         return self._bead_offset
+
+    @property
+    def far_face_m(self) -> dict[int, float]:
+        return dict(self._far_face)
 
 
 @dataclass(frozen=True)
@@ -386,7 +411,7 @@ def extract_faces(
         pts = scan_points_base(scan, mount)
         for k, v in pts.invalid.items():
             invalid[k] += v
-        fp = frame_face_points(pts, config, top.value, top.bead_offset_m)
+        fp = frame_face_points(pts, config, top.value, top.bead_offset_m, top.far_face_m)
         top.update(fp)
         if len(fp):
             faces.append(fp)

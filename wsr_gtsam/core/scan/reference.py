@@ -19,12 +19,14 @@ from wsr_gtsam.core.scan.records import (
     ScanPoints,
 )
 from wsr_gtsam.core.scan.rules import (
+    _band_rows,
     _bead_samples,
     _behind_top,
     _below_band_face,
     _blind_bound,
     _dense_above_bead,
     _dot_sigma,
+    _far_class_heights,
     _is_dense,
     _learned_top,
     _lone_bias,
@@ -234,6 +236,7 @@ def frame_face_points_reference(
     config: ScanConfig,
     top_z_m: float = float("nan"),
     bead_offset_m: float = float("nan"),
+    far_face_m: dict[int, float] | None = None,
 ) -> FacePoints:
     """Readable reference of :func:`frame_face_points` (the tests hold the fast one to it).
 
@@ -241,15 +244,18 @@ def frame_face_points_reference(
     Dense clusters first: their top's height tells the sparse (far) faces from
     their tops; ``top_z_m`` is used when no dense face of this scan shows it.
     A sparse near face is read past the glass corner's bead learned across scans
-    (``bead_offset_m``, m, < 0; NaN: none): ``rules._near_bead_face``.
+    (``bead_offset_m``, m, < 0; NaN: none): ``rules._near_bead_face``. A far
+    point's band and profile zone are read at the height its ray has at the far
+    face (``far_face_m``: side → ``|y|`` learned across scans, m; else this
+    scan's other face points): ``rules._band_rows``, ``rules._far_class_heights``.
 
     Clutter far away in the same band (room walls) and the opposite frame on the
     other side are separate clusters in ``|y|``; a lone nearer point (fewer than
     ``config.min_cluster_points``) is skipped as noise.
     """
-    lo, hi = config.frame_band_m
     z = points.xyz[:, 2]
-    band = np.flatnonzero((z >= lo) & (z <= hi))
+    far = far_face_m if far_face_m is not None else {}
+    band = _band_rows(points, config, far)
     clusters: dict[int, tuple[IntArray, FloatArray]] = {}
     for side in (LEFT, RIGHT):
         on_side = band[side * points.xyz[band, 1] > 0.0]
@@ -299,7 +305,19 @@ def frame_face_points_reference(
             )
             face = np.asarray(kept, dtype=np.int64)
             picked[side], face_y[side] = rows[face], y_face
-            bias[side] = [_profile_bias(float(v), top, config) for v in z[rows[face]]]
+            z_class = z[rows[face]].tolist()
+            if y_face > config.near_face_max_m:  # a far face: by its rays' heights there
+                z_class = _far_class_heights(
+                    points,
+                    rows.tolist(),
+                    lat_l,
+                    z_l,
+                    face.tolist(),
+                    side,
+                    far.get(side, math.nan),
+                    config,
+                )
+            bias[side] = [_profile_bias(v, top, config) for v in z_class]
             if not np.any(z[rows] >= top - margin):  # no ray of this side on the top
                 step = points.angle_step_rad
                 bias[side] = [

@@ -477,3 +477,104 @@ def _median_seq(values: list[float]) -> float:
     s = sorted(values)
     m = len(s) // 2
     return s[m] if len(s) % 2 else (s[m - 1] + s[m]) / 2
+
+
+# ----------------------------------------------------------- far points by the ray's height
+# A far return's range noise moves it along its ray, which descends at φ: laterally by
+# δr·cos φ, in height by −δr·sin φ. A height threshold on the noisy point slices a ray's
+# cloud by its range noise (above the cut δr < 0, inward; below, outward), and at a
+# constant standoff the same ray meets the face at the same height every scan: the
+# classes' dots are biased, not noisy. So far points are classified by the height their
+# ray has at the face's lateral distance, which their own noise does not move
+# (docs/design.md, Frame dots).
+
+
+def _ray_height_at(xyz: FloatArray, origin: FloatArray, side: int, d_face: float) -> float:
+    """Height (m, base_link z) the ray of point ``xyz`` has at the face's ``|y|`` = ``d_face``.
+
+    The ray runs from the laser ``origin`` through the point; its height at the
+    lateral distance ``d_face`` (m, from base_link's x axis on ``side``) is
+    ``z_o + (z − z_o)·L_face/L_point``, lateral distances from the laser.
+    """
+    oy, oz = float(origin[1]), float(origin[2])
+    lat_p = side * (float(xyz[1]) - oy)
+    lat_f = d_face - side * oy
+    z = float(xyz[2])
+    if lat_p <= 0.0 or lat_f <= 0.0:
+        return z
+    return oz + (z - oz) * (lat_f / lat_p)
+
+
+def _far_face_ref(lateral: list[float], face: list[int], k: int, prior: float, tol: float) -> float:
+    """The far face's ``|y|`` (m) that point ``face[k]``'s ray height is taken at; NaN: none.
+
+    The face learned from the recent scans (``prior``, NaN: none) where it agrees
+    with this scan's face (its median ``|y|`` within ``tol``); else the median of
+    this scan's other face points: either is independent of this point's own range
+    noise. A lone point without a prior has none (its own height is used).
+    """
+    others = [lateral[i] for j, i in enumerate(face) if j != k]
+    here = _median_seq([lateral[i] for i in face])
+    if math.isfinite(prior) and abs(here - prior) <= tol:
+        return prior
+    return _median_seq(others) if others else float("nan")
+
+
+def _far_class_heights(
+    points: ScanPoints,
+    rows: list[int],
+    lateral: list[float],
+    z: list[float],
+    face: list[int],
+    side: int,
+    prior: float,
+    config: ScanConfig,
+) -> list[float]:
+    """Per point of a far face (``face`` indexes ``rows``/``lateral``/``z``): its class height.
+
+    The height (m) its ray has at the face (:func:`_ray_height_at` at
+    :func:`_far_face_ref`), what the profile-bias zones and the band's floor read
+    for a far point; its own ``z`` without the laser's position or a face to
+    project on. ``prior`` (m, NaN: none) is the far face learned across scans.
+    """
+    if points.origin_m is None:
+        return [z[i] for i in face]
+    sig = _dot_sigma(points.xyz[[rows[i] for i in face]], points.origin_m, config)
+    tol = 3.0 * float(np.max(sig)) if len(sig) else 0.0
+    out: list[float] = []
+    for k, i in enumerate(face):
+        d = _far_face_ref(lateral, face, k, prior, tol)
+        if math.isfinite(d):
+            out.append(_ray_height_at(points.xyz[rows[i]], points.origin_m, side, d))
+        else:
+            out.append(z[i])
+    return out
+
+
+def _band_rows(points: ScanPoints, config: ScanConfig, far_face: dict[int, float]) -> IntArray:
+    """Rows of ``points`` in the frame band: by z, a far face's points by their ray's height.
+
+    A point within a far face's reach (``|y|`` within 3 σ of its lateral noise
+    plus a bead's and a top edge's size of the face learned across scans,
+    ``far_face``: side → ``|y|``, m) is in the band when its ray's height at that
+    face (:func:`_ray_height_at`) is: its own height would cut its ray's cloud
+    along the range noise at the band's floor. Every other point by its z.
+    """
+    lo, hi = config.frame_band_m
+    xyz = points.xyz
+    z = xyz[:, 2]
+    inside = (z >= lo) & (z <= hi)
+    if points.origin_m is None or not far_face:
+        return np.flatnonzero(inside)
+    sig = _dot_sigma(xyz, points.origin_m, config)
+    reach = 3.0 * sig + config.bead_height_m + config.top_edge_m
+    for side, d in far_face.items():
+        if not (math.isfinite(d) and d > config.near_face_max_m):
+            continue
+        # only a few centimetres of height: the range noise moves a far point by σ·sin φ
+        near_d = (side * xyz[:, 1] > 0.0) & (np.abs(np.abs(xyz[:, 1]) - d) <= reach)
+        near_d &= (z >= lo - 0.02) & (z <= hi + 0.02)
+        for row in np.flatnonzero(near_d).tolist():
+            h = _ray_height_at(xyz[row], points.origin_m, side, d)
+            inside[row] = lo <= h <= hi
+    return np.flatnonzero(inside)
