@@ -552,13 +552,15 @@ def _far_class_heights(
 
 
 def _band_rows(points: ScanPoints, config: ScanConfig, far_face: dict[int, float]) -> IntArray:
-    """Rows of ``points`` in the frame band: by z, a far face's points by their ray's height.
+    """Rows of ``points`` in the frame band: by z, and a far face's points by their ray's height.
 
-    A point within a far face's reach (``|y|`` within 3 σ of its lateral noise
-    plus a bead's and a top edge's size of the face learned across scans,
-    ``far_face``: side → ``|y|``, m) is in the band when its ray's height at that
-    face (:func:`_ray_height_at`) is: its own height would cut its ray's cloud
-    along the range noise at the band's floor. Every other point by its z.
+    A point below the band's floor within a far face's reach (``|y|`` within 3 σ
+    of its lateral noise plus a bead's and a top edge's size of the face learned
+    across scans, ``far_face``: side → ``|y|``, m) is in the band when its ray's
+    height at that face (:func:`_ray_height_at`) is: the floor would otherwise
+    cut the cloud of a ray landing just above it along the range noise, keeping
+    its inward part. Only added, never removed: a face learned a few mm off
+    would drop a whole ray's returns every scan, and with them what corrects it.
     """
     lo, hi = config.frame_band_m
     xyz = points.xyz
@@ -571,9 +573,9 @@ def _band_rows(points: ScanPoints, config: ScanConfig, far_face: dict[int, float
     for side, d in far_face.items():
         if not (math.isfinite(d) and d > config.near_face_max_m):
             continue
-        # only a few centimetres of height: the range noise moves a far point by σ·sin φ
         near_d = (side * xyz[:, 1] > 0.0) & (np.abs(np.abs(xyz[:, 1]) - d) <= reach)
-        near_d &= (z >= lo - 0.02) & (z <= hi + 0.02)
+        # below the floor by a few mm at most: the range noise moves a far point by σ·sin φ
+        near_d &= (z >= lo - 0.01) & (z < lo)
         for row in np.flatnonzero(near_d).tolist():
             h = _ray_height_at(xyz[row], points.origin_m, side, d)
             inside[row] = lo <= h <= hi
