@@ -22,6 +22,7 @@ from wsr_gtsam.config import ScanConfig
 from wsr_gtsam.core.scan import (
     LEFT,
     FrameTop,
+    face_bias,
     frame_face_points,
     frame_face_points_reference,
     scan_points_base,
@@ -70,8 +71,9 @@ def test_far_classes_are_unbiased_when_a_ray_lands_at_a_threshold(landing_m: flo
         np.testing.assert_array_equal(ref.xyz, face.xyz)
         np.testing.assert_array_equal(ref.bias_m, face.bias_m)
         top.update(face)
+        bias = face_bias(face)
         for k in np.flatnonzero((face.side == LEFT) & (np.abs(face.xyz[:, 1] - FAR_M) < 0.05)):
-            b = float(face.bias_m[k])
+            b = float(bias[k])
             name = "exact" if b == 0.0 else ("bead" if b < 0.0 else "top edge")
             offsets[name].append(float(face.xyz[k, 1]) - FAR_M)
     n_far = sum(len(v) for v in offsets.values())

@@ -260,15 +260,19 @@ _height = st.one_of(st.floats(-0.02, 0.08), st.sampled_from([0.003, 0.06, 0.03])
     origin=st.sampled_from([None, (0.0, 0.0, 0.17), (0.01, -0.02, 0.1)]),
     top=st.one_of(st.just(float("nan")), st.floats(0.0, 0.07)),
     bead=st.one_of(st.just(float("nan")), st.floats(-0.008, -0.001)),
+    far=st.one_of(
+        st.none(), st.dictionaries(st.sampled_from([LEFT, RIGHT]), st.floats(0.3, 0.65), max_size=2)
+    ),
 )
-def test_frame_face_points_equals_reference(pts, snap, min_points, origin, top, bead) -> None:  # type: ignore[no-untyped-def]
+def test_frame_face_points_equals_reference(pts, snap, min_points, origin, top, bead, far) -> None:  # type: ignore[no-untyped-def]
     # snapped lateral values make ties, exact medians and equal-height points likely;
     # with the laser's origin the neighbour-ray rules run on whatever rays are adjacent
     xyz = [[0.0, round(y, 2) if snap else y, z] for y, z in pts]
     points = _points_from(np.array(xyz, dtype=float).reshape(-1, 3), origin)
     cfg = ScanConfig(min_cluster_points=min_points, sparse_face_points=8 if snap else 4)
-    ref = frame_face_points_reference(points, cfg, top, bead)
-    fast = frame_face_points(points, cfg, top, bead)
+    # far: the far faces learned across scans, what far points' rays are read at
+    ref = frame_face_points_reference(points, cfg, top, bead, far)
+    fast = frame_face_points(points, cfg, top, bead, far)
     _assert_same_faces(fast, ref)
 
 
