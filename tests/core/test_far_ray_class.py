@@ -3,7 +3,7 @@
 A far return's range noise moves it along its ray, laterally by ``δr·cos φ`` and
 in height by ``−δr·sin φ``. At a constant standoff one ray meets the far face at
 the same height every scan; a height threshold on the noisy point (the band's
-floor, the bead zone's bound) then splits that ray's cloud by its range noise:
+floor, the bead zone's bound, the cut below the frame's top) then splits that ray's cloud by its range noise:
 the dots above the cut lie inward of the face, those below outward. Classified
 by the height the ray has at the face, each class is unbiased. A noise-free
 scan cannot show it.
@@ -43,14 +43,19 @@ def _phase_for(landing_m: float) -> float:
     return (a + math.pi) % inc
 
 
+# 0.0230: its steeper neighbour lands at 8.5 mm (just over the bead bound), and it
+# ~0.6 mm under the cut below the top the near face shows (≈ 27.6 mm, less 4 mm)
 @pytest.mark.parametrize(
     "landing_m",
-    [0.0075, 0.0035],
-    ids=["just-under-the-bead-bound", "just-over-the-band-floor"],
+    [0.0075, 0.0035, 0.0230],
+    ids=[
+        "just-under-the-bead-bound",
+        "just-over-the-band-floor",
+        "just-over-the-bead-bound-and-under-the-top-cut",
+    ],
 )
 def test_far_classes_are_unbiased_when_a_ray_lands_at_a_threshold(landing_m: float) -> None:
     cfg, mount = ScanConfig(), Mount()
-    assert cfg.frame_band_m[0] < landing_m < cfg.bead_height_m
     clean = profile_scan(
         box_profile(height=0.03),
         FAR_M,

@@ -38,6 +38,7 @@ from wsr_gtsam.core.scan.rules import (
     _profile_bias,
     _ray_directions,
     _ray_offsets_ns,
+    _select_heights,
     _stamp_name,
     _top_landed_to_face,
 )
@@ -250,7 +251,8 @@ def frame_face_points(
         rows = [band_i[m] for m in members]
         top = _sparse_top_seq(c_z, margin, top_learned)
         behind = _behind_top(points, rows, side, top, margin)
-        face, y_face = _sparse_face_seq(c_lat, c_z, margin, top, behind)
+        z_sel = _select_heights(points, rows, c_z, side, far.get(side, math.nan), config)
+        face, y_face = _sparse_face_seq(c_lat, z_sel, margin, top, behind)
         if face:
             if y_face <= config.near_face_max_m:
                 samples += _bead_samples(face, c_lat, c_z, top, config)

@@ -33,6 +33,7 @@ from wsr_gtsam.core.scan.rules import (
     _lone_ray_ok,
     _near_bead_face,
     _profile_bias,
+    _select_heights,
     _stamp_name,
     _top_landed_to_face,
 )
@@ -295,7 +296,12 @@ def frame_face_points_reference(
         margin = config.sparse_top_margin_m
         top = _sparse_top(z[rows], margin, top_learned)
         behind = np.array(_behind_top(points, rows, side, top, margin), dtype=bool)
-        face, y_face = _sparse_face(lateral, z[rows], margin, top, behind)
+        z_sel = _select_heights(
+            points, rows.tolist(), z[rows].tolist(), side, far.get(side, math.nan), config
+        )
+        face, y_face = _sparse_face(
+            lateral, np.asarray(z_sel, dtype=np.float64), margin, top, behind
+        )
         if len(face):
             lat_l, z_l = lateral.tolist(), z[rows].tolist()
             if y_face <= config.near_face_max_m:

@@ -580,3 +580,29 @@ def _band_rows(points: ScanPoints, config: ScanConfig, far_face: dict[int, float
             h = _ray_height_at(xyz[row], points.origin_m, side, d)
             inside[row] = lo <= h <= hi
     return np.flatnonzero(inside)
+
+
+def _select_heights(
+    points: ScanPoints, rows: list[int], z: list[float], side: int, prior: float, config: ScanConfig
+) -> list[float]:
+    """Heights (m) a sparse cluster's points are told from the frame's top by.
+
+    Within a far face's reach of the face learned across scans (``prior``,
+    ``|y|`` m beyond ``near_face_max_m``; as :func:`_band_rows`), the height of
+    the point's ray at that face (:func:`_ray_height_at`): a cut below the top on
+    the noisy height would keep the outward part of a ray landing just under
+    it. A point on the top lies beyond the face, so its ray is higher still
+    there. Every other point by its own ``z``.
+    """
+    if points.origin_m is None or not (math.isfinite(prior) and prior > config.near_face_max_m):
+        return list(z)
+    xyz = points.xyz
+    sig = _dot_sigma(xyz[rows], points.origin_m, config)
+    reach = 3.0 * sig + config.bead_height_m + config.top_edge_m
+    out: list[float] = []
+    for k, row in enumerate(rows):
+        if abs(abs(float(xyz[row, 1])) - prior) <= float(reach[k]):
+            out.append(_ray_height_at(xyz[row], points.origin_m, side, prior))
+        else:
+            out.append(z[k])
+    return out
