@@ -3,8 +3,9 @@
 A far return's range noise moves it along its ray, laterally by ``δr·cos φ`` and
 in height by ``−δr·sin φ``. At a constant standoff one ray meets the far face at
 the same height every scan; a height threshold on the noisy point (the band's
-floor, the bead zone's bound, the cut below the frame's top) then splits that ray's cloud by its range noise:
-the dots above the cut lie inward of the face, those below outward. Classified
+floor, the bead zone's bound, the cut below the frame's top) then splits that
+ray's cloud by its range noise: the dots above the cut lie inward of the face,
+those below outward. Classified
 by the height the ray has at the face, each class is unbiased. A noise-free
 scan cannot show it.
 """
