@@ -56,14 +56,17 @@ def test_rectangle_offsets_reach_the_sides_they_set() -> None:
 
 
 def test_a_world_whose_far_faces_disagree_reports_a_sigma_that_covers_its_error() -> None:
-    """World 32 of the family without the profile-bias term and the far-face offsets: its
-    shorter side ≈ 4.7 mm off, which the graph's marginals alone put at 4.5σ; its near and far
-    faces disagree, and that disagreement covers it."""
+    """World 32 of the family without the profile-bias term and the far-face offsets: a side
+    beyond the 3 mm bound (the shorter one ≈ 4.7 mm off with far points classified by their
+    own heights, which the graph's marginals alone put at 4.5σ; the longer one ≈ 10 mm with
+    them classified by their rays' heights); its near and far faces disagree, and that
+    disagreement covers it."""
     cfg = default_config()
     wc = dataclasses.replace(cfg.window, profile_bias=False, far_face_offset=False)
     cfg = dataclasses.replace(cfg, window=wc)
     r = evaluate_world(draw_world(32), cfg)
     assert not r["error"]
     err, std = np.abs(np.asarray(r["side_err"])), np.asarray(r["side_std"])
-    assert err[0] > 0.003  # the world is a hard one: its side is beyond the 3 mm bound
-    assert err[0] <= 3.0 * std[0]
+    k = int(np.argmax(err))
+    assert err[k] > 0.003  # the world is a hard one: a side is beyond the 3 mm bound
+    assert err[k] <= 3.0 * std[k]
