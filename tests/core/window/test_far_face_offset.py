@@ -6,6 +6,7 @@ import gtsam
 import numpy as np
 import pytest
 
+from tests.core.window.window_synth import one_pose_rectangle
 from wsr_gtsam.core.window import factors as wf
 from wsr_gtsam.core.window import model as wm
 from wsr_gtsam.core.window import problem as wp
@@ -105,19 +106,7 @@ def _solve(far_class: int) -> tuple[gtsam.Values, gtsam.Marginals]:
     """A 2 × 1 m rectangle seen from one pose: near dots on every edge (2 mm σ) and far dots
     of edge 1 (5 mm σ) 20 mm outside it; the pose and window free but for weak priors."""
     a, b = 2.0, 1.0
-    model = wm.RectangleModel()
-    truth = np.array([[-a / 2, -b / 2], [a / 2, -b / 2], [a / 2, b / 2], [-a / 2, b / 2]])
-    v = gtsam.Values()
-    model.insert(v, truth + 0.01)
-    v.insert(wm.X(0), gtsam.Pose2(0.0, 0.0, 0.0))
-    g = gtsam.NonlinearFactorGraph()
-    g.add(gtsam.PriorFactorPose2(wm.X(0), gtsam.Pose2(), gtsam.noiseModel.Isotropic.Sigma(3, 1.0)))
-    g.add(gtsam.PriorFactorPose2(wm.KEY_W, gtsam.Pose2(), gtsam.noiseModel.Isotropic.Sigma(3, 1.0)))
-    g.add(
-        gtsam.PriorFactorVector(
-            wm.KEY_S, np.array([a, b]), gtsam.noiseModel.Isotropic.Sigma(2, 1.0)
-        )
-    )
+    model, _, v, g = one_pose_rectangle(a, b, 0.01)
     for j in range(4):
         for c in range(wm.FAR_CLASSES):
             g.add(

@@ -8,6 +8,7 @@ import gtsam
 import numpy as np
 import pytest
 
+from tests.core.window.window_synth import one_pose_rectangle
 from wsr_gtsam.config import Config, default_config
 from wsr_gtsam.core.window import assemble as wa
 from wsr_gtsam.core.window import factors as wf
@@ -90,19 +91,7 @@ def _side_from_far_dots(cfg: Config) -> float:
     8 mm inside it, never outside), and 10 that claim no bias but lie 12 mm inside.
     The side ``a`` the solve gives (m)."""
     a, b = 2.0, 1.0
-    model = wm.RectangleModel()
-    truth = np.array([[-a / 2, -b / 2], [a / 2, -b / 2], [a / 2, b / 2], [-a / 2, b / 2]])
-    v = gtsam.Values()
-    model.insert(v, truth)
-    v.insert(wm.X(0), gtsam.Pose2())
-    g = gtsam.NonlinearFactorGraph()
-    g.add(gtsam.PriorFactorPose2(wm.X(0), gtsam.Pose2(), gtsam.noiseModel.Isotropic.Sigma(3, 1.0)))
-    g.add(gtsam.PriorFactorPose2(wm.KEY_W, gtsam.Pose2(), gtsam.noiseModel.Isotropic.Sigma(3, 1.0)))
-    g.add(
-        gtsam.PriorFactorVector(
-            wm.KEY_S, np.array([a, b]), gtsam.noiseModel.Isotropic.Sigma(2, 1.0)
-        )
-    )
+    model, _, v, g = one_pose_rectangle(a, b)
     t = np.linspace(-0.3, 0.3, 20)
     near = {
         0: np.column_stack([t, np.full(20, -b / 2)]),

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import gtsam
 import numpy as np
 
 from wsr_gtsam.core.geometry import wrap_angle
+from wsr_gtsam.core.window import model as wm
 from wsr_gtsam.core.window import problem as wp
 
 NS = 1_000_000_000
@@ -174,3 +176,26 @@ def problem_of(s: Synth, *, imu: bool = True) -> wp.WindowProblem:
         imu_stamps_ns=s.imu_stamps if imu else None,
         imu_yaw_rate=s.imu_rate if imu else None,
     )
+
+
+def one_pose_rectangle(
+    a: float, b: float, start_offset_m: float = 0.0
+) -> tuple[wm.RectangleModel, np.ndarray, gtsam.Values, gtsam.NonlinearFactorGraph]:
+    """An ``a`` × ``b`` m rectangle centred on one pose X(0) at the origin, with weak
+    (1 m / 1 rad) priors on the pose, the window pose and the size: the model, the true
+    corners (CCW), the initial values (the truth shifted by ``start_offset_m``) and the graph."""
+    model = wm.RectangleModel()
+    truth = np.array([[-a / 2, -b / 2], [a / 2, -b / 2], [a / 2, b / 2], [-a / 2, b / 2]])
+    values = gtsam.Values()
+    model.insert(values, truth + start_offset_m)
+    values.insert(wm.X(0), gtsam.Pose2())
+    weak3 = gtsam.noiseModel.Isotropic.Sigma(3, 1.0)
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.PriorFactorPose2(wm.X(0), gtsam.Pose2(), weak3))
+    graph.add(gtsam.PriorFactorPose2(wm.KEY_W, gtsam.Pose2(), weak3))
+    graph.add(
+        gtsam.PriorFactorVector(
+            wm.KEY_S, np.array([a, b]), gtsam.noiseModel.Isotropic.Sigma(2, 1.0)
+        )
+    )
+    return model, truth, values, graph
