@@ -263,6 +263,17 @@ def estimate_stages(
     return float(rd), float(index), float(run), int(kf)
 
 
+def _codes(compare: str) -> list[tuple[str, Path]]:
+    """The codes to time, (name, checkout): ``compare``'s ``NAME=DIR`` first, then this one."""
+    from benchmarks.provenance import code_version
+
+    codes = [(code_version(), Path(__file__).resolve().parents[1])]
+    if compare:
+        name, _, d = compare.partition("=")
+        codes.insert(0, (name, Path(d)))
+    return codes
+
+
 def estimate_main() -> None:
     """CPU of the stages before the window graph, per code, interleaved repeats (medians).
 
@@ -271,8 +282,6 @@ def estimate_main() -> None:
     import argparse
     import statistics
     import sys
-
-    from benchmarks.provenance import code_version
 
     ap = argparse.ArgumentParser(description="CPU of index + read_and_estimate, per code")
     ap.add_argument("mode", choices=["estimate"])
@@ -283,11 +292,7 @@ def estimate_main() -> None:
     ap.add_argument("--compare", default="", help="NAME=DIR: also the code in DIR")
     ap.add_argument("--log-dir", required=True)
     a = ap.parse_args()
-    here = Path(__file__).resolve().parents[1]
-    codes = [(code_version(), here)]
-    if a.compare:
-        name, _, d = a.compare.partition("=")
-        codes.insert(0, (name, Path(d)))
+    codes = _codes(a.compare)
     print(
         "| code | preset | laps | keyframes | read+decode CPU s | index CPU s "
         "| read_and_estimate CPU s | (index + read_and_estimate) / read+decode |"
@@ -322,8 +327,6 @@ def recording_main() -> None:
     import sys
     import tempfile
 
-    from benchmarks.provenance import code_version
-
     ap = argparse.ArgumentParser(description="`wsr optimize` on one recording, per code")
     ap.add_argument("mode", choices=["recording"])
     ap.add_argument("path")
@@ -331,11 +334,7 @@ def recording_main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--compare", default="", help="NAME=DIR: also the code in DIR")
     a = ap.parse_args()
-    here = Path(__file__).resolve().parents[1]
-    codes = [(code_version(), here)]
-    if a.compare:
-        name, _, d = a.compare.partition("=")
-        codes.insert(0, (name, Path(d)))
+    codes = _codes(a.compare)
     path = Path(a.path).resolve()
     keys = ("index", "read_and_estimate", "solve", "window_graph", "shape", "write")
     got: dict[str, list[tuple[float, float, float, dict[str, float]]]] = {c: [] for c, _ in codes}
