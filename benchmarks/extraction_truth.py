@@ -10,7 +10,10 @@ and the far dots (across the window) give:
 * bias: the σ-weighted mean offset of the dots within 50 mm of the outline (a
   systematic error the graph sees as a shifted edge);
 * gross: the share of dots more than 50 mm off (returns beyond the frame: walls,
-  clutter, the room's floor), which the graph must reject by association.
+  clutter, the room's floor), which the graph must reject by association;
+* per profile-bias class of the far dots (``FacePoints.bias_m``: *exact* 0, *inward* < 0
+  the bead zone, *outward* > 0 a top edge or a blind standoff), the count and mean offset
+  within 50 mm: a class the graph trusts that sits off the face shows here.
 
     python -m benchmarks.extraction_truth [--worlds 100] [--first-seed 0] [--seeds a,b]
         [--cache DIR] [--set scan.KNOB=VALUE ...] [--out FILE]
@@ -33,6 +36,8 @@ import numpy as np
 from benchmarks.provenance import code_version
 
 GROSS_M = 0.05
+FAR_CLASSES = ("exact", "inward", "outward")
+CLASS_MIN_DOTS = 20  # an edge's class counts toward the worst-edge figures from this many dots
 
 
 def outline_offsets(xy: np.ndarray, corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -67,6 +72,7 @@ def measure_world(seed: int, overrides: dict[str, float], cache: Path | None) ->
     from wsr_gtsam.core.dots import interpolate_poses
     from wsr_gtsam.core.frames import FrameTracker
     from wsr_gtsam.core.geometry import compose_points
+    from wsr_gtsam.core.scan import face_bias
     from wsr_gtsam.records import Scan, TruePose
     from wsr_gtsam.sim.worlds import draw_world
 
@@ -81,15 +87,18 @@ def measure_world(seed: int, overrides: dict[str, float], cache: Path | None) ->
             tracker(r)
     st = np.array([p.stamp_ns for p in truth], dtype=np.int64)
     ps = np.array([[p.x, p.y, p.theta] for p in truth])
-    xy, lateral, sigma = [], [], []
+    xy, lateral, sigma, bound = [], [], [], []
     for f in tracker.faces:
         xy.append(compose_points(interpolate_poses(st, ps, f.stamps_ns), f.xy))
         lateral.append(np.abs(f.y))
         sigma.append(np.asarray(f.sigma_m, dtype=float))
+        bound.append(face_bias(f))
     out: dict[str, Any] = {"seed": seed, "params": world.as_dict(), "edges": []}
     if not xy:
         return out
     pts, lat, sig = np.concatenate(xy), np.concatenate(lateral), np.concatenate(sigma)
+    bnd = np.concatenate(bound)
+    classes = {"exact": bnd == 0, "inward": bnd < 0, "outward": bnd > 0}
     off, edge = outline_offsets(pts, np.array(sim.truth.corners, dtype=float))
     far = lat > config.window.far_side_m
     for e in range(len(sim.truth.corners)):
@@ -105,6 +114,16 @@ def measure_world(seed: int, overrides: dict[str, float], cache: Path | None) ->
                 "gross": float(np.mean(np.abs(off[m]) > GROSS_M)) if m.any() else float("nan"),
                 "lateral_m": float(np.median(lat[m])) if m.any() else float("nan"),
             }
+        near_face = (edge == e) & far & (np.abs(off) <= GROSS_M)
+        row["far_classes"] = {
+            name: {
+                "n": int((near_face & sel).sum()),
+                "mean_m": float(np.mean(off[near_face & sel]))
+                if (near_face & sel).any()
+                else float("nan"),
+            }
+            for name, sel in classes.items()
+        }
         out["edges"].append(row)
     return out
 
@@ -118,6 +137,31 @@ def _worst(rows: Sequence[dict[str, Any]], key: str, what: str) -> list[float]:
         if v:
             vals.append(max(v))
     return vals
+
+
+def class_rows(rows: Sequence[dict[str, Any]]) -> list[str]:
+    """Markdown rows of the far dots by profile-bias class: dots, pooled mean offset, and per
+    world the edge (≥ ``CLASS_MIN_DOTS`` of the class) whose mean offset is largest in size."""
+    out = []
+    for name in FAR_CLASSES:
+        n_all, total, worst = 0, 0.0, []
+        for r in rows:
+            per_edge = [e["far_classes"][name] for e in r["edges"] if "far_classes" in e]
+            for c in per_edge:
+                if c["n"]:
+                    n_all += c["n"]
+                    total += c["n"] * c["mean_m"]
+            big = [abs(c["mean_m"]) for c in per_edge if c["n"] >= CLASS_MIN_DOTS]
+            if big:
+                worst.append(max(big))
+        w = np.asarray(worst) * 1e3
+        q = np.percentile(w, [50, 90]) if len(w) else [np.nan, np.nan]
+        pooled = total / n_all * 1e3 if n_all else float("nan")
+        mx = w.max() if len(w) else float("nan")
+        out.append(
+            f"| {name} | {n_all} | {pooled:+.2f} | {q[0]:.2f} / {q[1]:.2f} / {mx:.1f} | {len(w)} |"
+        )
+    return out
 
 
 def report(rows: Sequence[dict[str, Any]], title: str, command: str) -> str:
@@ -142,6 +186,14 @@ def report(rows: Sequence[dict[str, Any]], title: str, command: str) -> str:
         f"| near bias (mm) | {dist(_worst(rows, 'near', 'bias_m'), 1e3, '.2f')} |",
         f"| far bias (mm) | {dist(_worst(rows, 'far', 'bias_m'), 1e3, '.2f')} |",
         f"| far gross share | {dist(_worst(rows, 'far', 'gross'), 1.0, '.3f')} |",
+        "",
+        "Far dots within 50 mm by profile-bias class (exact: no bound, trusted most; inward:",
+        "the bead zone; outward: a top edge or a blind standoff):",
+        "",
+        "| class | dots | pooled mean (mm) | worst edge per world, median / 90th / max (mm) "
+        "| worlds |",
+        "| --- | --- | --- | --- | --- |",
+        *class_rows(rows),
         "",
         "| world | near bias per edge (mm) | far bias per edge (mm) | far gross share |",
         "| --- | --- | --- | --- |",
